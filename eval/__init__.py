@@ -1,0 +1,1 @@
+"""Trajectory metrics, experiments and reports."""

@@ -1,0 +1,1 @@
+"""GTSAM factors that bring the learned IMU models into factor graphs."""

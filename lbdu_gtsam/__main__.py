@@ -1,0 +1,5 @@
+import sys
+
+from lbdu_gtsam.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Training of the learned IMU models (three stages, no bias labels)."""
