@@ -14,7 +14,7 @@ import sys
 from lbdu_gtsam.errors import DataError
 
 # Order is the order shown in ``lbdu --help``.
-COMMANDS = ["info", "eval", "convert"]
+COMMANDS = ["bench"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,23 @@
+"""``lbdu bench NAME``: benchmarks that print side-by-side ratios measured in one run."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+# name -> "module:function"; each function takes the parsed args and prints its table.
+BENCHES: dict[str, str] = {}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="run a benchmark and print measured ratios")
+    p.add_argument("name", choices=sorted(BENCHES), help="which benchmark")
+    p.add_argument("--data", help="dataset root or sequence folder (default: LBDU_DATA)")
+    p.add_argument("--model", help="model directory from `lbdu train`")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    module, func = BENCHES[args.name].split(":")
+    return int(getattr(importlib.import_module(module), func)(args) or 0)

@@ -1,0 +1,57 @@
+"""The contract every estimator (MSCKF, fixed-lag smoother, batch) fulfils.
+
+An estimator is a function ``(problem: EstimationProblem) -> EstimatorResult``.
+``lbdu run --estimator NAME`` builds the problem once, so filter and smoother see
+identical inputs and any comparison is one flag apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lbdu_gtsam.imu_model import BoundImuModel
+from lbdu_gtsam.types import Sequence
+from lbdu_gtsam.vision.tracks import FeatureTracks
+
+
+@dataclass
+class InitialState:
+    """State at ``t_ns``: ``R_WB`` (3,3), ``v_WB`` m/s, ``p_WB`` m, ``b`` = [b_g rad/s, b_a m/s^2]."""
+
+    t_ns: int
+    R_WB: np.ndarray
+    v_WB: np.ndarray
+    p_WB: np.ndarray
+    b: np.ndarray
+
+
+@dataclass
+class EstimationProblem:
+    seq: Sequence
+    model: BoundImuModel
+    tracks: FeatureTracks | None
+    x0: InitialState
+    options: dict = field(default_factory=dict)
+
+
+@dataclass
+class EstimatorResult:
+    """Estimates at camera/keyframe stamps.
+
+    ``cov_diag`` (M,15) is the marginal error-state variance
+    [dtheta rad^2, dv (m/s)^2, dp m^2, db_g, db_a] where the estimator provides it.
+    ``trajectories`` holds extra named outputs (e.g. the smoother's ``smoothed``)
+    as ``(t_ns, p_WB, q_WB_wxyz)``. ``timing_s`` maps a stage name to seconds.
+    """
+
+    t_ns: np.ndarray
+    p_WB: np.ndarray
+    q_WB_wxyz: np.ndarray
+    v_WB: np.ndarray
+    b: np.ndarray
+    cov_diag: np.ndarray | None = None
+    trajectories: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
+    timing_s: dict[str, float] = field(default_factory=dict)
+    diagnostics: dict = field(default_factory=dict)
