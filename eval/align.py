@@ -1,0 +1,156 @@
+"""Putting an estimate next to its ground truth: association in time, alignment in space.
+
+Association pairs estimate poses with ground-truth poses by timestamp (int64 ns):
+
+- ``"nearest"`` (default): nearest neighbour within ``max_diff_s``, one-to-one, as
+  evo's ``sync.associate_trajectories`` with ``SyncMethod.nearest_time`` (the
+  ``evo_ape`` default), so numbers compare with evo's. With a 200 Hz ground truth
+  a pair is at most 2.5 ms apart.
+- ``"interp"``: the ground truth interpolated at every estimate stamp
+  (:meth:`GroundTruth.interpolate` with ``strict=False``: slerp / linear, never
+  across a gap or outside the span). No time offset at all, which suits a dense
+  (200 Hz) ground truth; stamps it cannot cover are dropped (evo's
+  ``SyncMethod.interpolation`` instead clamps stamps within ``max_diff`` of
+  either end to the end pose).
+
+Alignment is Umeyama's closed form (PAMI 1991) over the associated positions, in
+SE(3) (default, as the paper), Sim(3) (also scale, for monocular estimates) or
+none. The result maps the estimate's world frame into the ground truth's:
+``p' = s R p + t``, ``R_WB' = R R_WB``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.types import GroundTruth
+
+ALIGNMENTS = ("se3", "sim3", "none")
+ASSOCIATIONS = ("nearest", "interp")
+
+
+@dataclass(frozen=True)
+class AlignmentResult:
+    """Similarity ``p_gt ~ s R p_est + t``: ``R`` (3,3), ``t`` (3,) m, ``s`` scale."""
+
+    R: np.ndarray
+    t: np.ndarray
+    s: float
+    method: str
+
+    def apply(self, p: np.ndarray, R_WB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Aligned positions (N,3) m and orientations (N,3,3) of an estimate."""
+        return self.s * p @ self.R.T + self.t, self.R @ R_WB
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 4x4 similarity ``[[s R, t], [0, 1]]``."""
+        T = np.eye(4)
+        T[:3, :3] = self.s * self.R
+        T[:3, 3] = self.t
+        return T
+
+
+def umeyama(p_src: np.ndarray, p_dst: np.ndarray, *, with_scale: bool = False) -> AlignmentResult:
+    """Least-squares ``(R, t, s)`` minimising ``sum ||p_dst - (s R p_src + t)||^2``.
+
+    ``p_src``, ``p_dst``: (N,3) corresponding points. Raises :class:`DataError`
+    when the points do not fix a rotation (fewer than 3, or all on one line).
+    """
+    p_src = np.asarray(p_src, dtype=float)
+    p_dst = np.asarray(p_dst, dtype=float)
+    if p_src.shape != p_dst.shape or p_src.ndim != 2 or p_src.shape[1] != 3:
+        raise ValueError(f"need two (N,3) arrays, got {p_src.shape} and {p_dst.shape}")
+    n = len(p_src)
+    mu_src, mu_dst = p_src.mean(0), p_dst.mean(0)
+    x, y = p_src - mu_src, p_dst - mu_dst
+    cov = y.T @ x / n  # Umeyama eq. 38
+    U, d, Vt = np.linalg.svd(cov)
+    # Rank >= 2 fixes the rotation: the third axis follows from the other two.
+    if n < 3 or np.count_nonzero(d > 1e-12 * max(d[0], 1e-300)) < 2:
+        raise DataError("alignment", f"{n} associated positions do not fix a rotation "
+                        "(need at least 3 not on one line); use --align none")
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0.0:
+        S[2, 2] = -1.0  # a rotation, not a reflection
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(d) @ S) / (np.sum(x * x) / n)) if with_scale else 1.0
+    return AlignmentResult(R, mu_dst - s * R @ mu_src, s, "sim3" if with_scale else "se3")
+
+
+def align(p_est: np.ndarray, p_gt: np.ndarray, method: str = "se3") -> AlignmentResult:
+    """Alignment of associated estimate positions to ground truth: 'se3', 'sim3' or 'none'."""
+    if method == "none":
+        return AlignmentResult(np.eye(3), np.zeros(3), 1.0, "none")
+    if method not in ALIGNMENTS:
+        raise ValueError(f"alignment must be one of {ALIGNMENTS}, got {method!r}")
+    return umeyama(p_est, p_gt, with_scale=method == "sim3")
+
+
+def _subset(traj: GroundTruth, idx: np.ndarray) -> GroundTruth:
+    def take(x: np.ndarray | None) -> np.ndarray | None:
+        return None if x is None else x[idx]
+
+    return GroundTruth(traj.t_ns[idx], traj.p_WB[idx], traj.q_WB_wxyz[idx], take(traj.v_WB),
+                       take(traj.b_g), take(traj.b_a), traj.gap_threshold_s)
+
+
+def nearest_pairs(t_a_ns: np.ndarray, t_b_ns: np.ndarray,
+                  max_diff_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``(ia, ib)`` pairing each stamp of ``t_a_ns`` with its nearest in ``t_b_ns``.
+
+    Both sorted, int64 ns. Pairs further apart than ``max_diff_ns`` are dropped;
+    when several ``a`` stamps pick the same ``b`` stamp only the closest keeps it,
+    so the pairing is one-to-one. On a tie the earlier ``b`` stamp wins, as in evo.
+    """
+    t_a = np.asarray(t_a_ns, dtype=np.int64)
+    t_b = np.asarray(t_b_ns, dtype=np.int64)
+    if len(t_a) == 0 or len(t_b) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    hi = np.clip(np.searchsorted(t_b, t_a, side="right"), 0, len(t_b) - 1)
+    lo = np.clip(hi - 1, 0, None)
+    d_hi = np.abs(t_b[hi] - t_a)
+    d_lo = np.abs(t_a - t_b[lo])
+    ib = np.where(d_lo <= d_hi, lo, hi)
+    dt = np.minimum(d_lo, d_hi)
+    ok = dt <= max_diff_ns
+    ia, ib, dt = np.nonzero(ok)[0], ib[ok], dt[ok]
+    # One-to-one: sort by (ib, dt) and keep the first of each ib.
+    order = np.lexsort((dt, ib))
+    first = np.diff(ib[order], prepend=-1) != 0
+    keep = np.sort(order[first])
+    return ia[keep], ib[keep]
+
+
+def associate(est: GroundTruth, gt: GroundTruth, *, method: str = "nearest",
+              max_diff_s: float = 0.01) -> tuple[GroundTruth, GroundTruth]:
+    """Synchronised copies ``(est, gt)`` of equal length, in time order.
+
+    ``nearest`` starts from the trajectory with fewer poses (the estimate on a
+    tie), like evo, so none of the sparser one's poses is lost; the estimate keeps
+    its own stamps. ``interp`` keeps the estimate stamps and interpolates the
+    ground truth there. Raises :class:`DataError` when nothing associates.
+    """
+    if method not in ASSOCIATIONS:
+        raise ValueError(f"association must be one of {ASSOCIATIONS}, got {method!r}")
+    if method == "interp":
+        gt_at = gt.interpolate(est.t_ns, strict=False)
+        ok = np.nonzero(np.all(np.isfinite(gt_at.p_WB), axis=1))[0]
+        est_s, gt_s = _subset(est, ok), _subset(gt_at, ok)
+    else:
+        max_diff_ns = int(round(max_diff_s * 1e9))
+        if len(est) > len(gt):
+            ig, ie = nearest_pairs(gt.t_ns, est.t_ns, max_diff_ns)
+        else:
+            ie, ig = nearest_pairs(est.t_ns, gt.t_ns, max_diff_ns)
+        est_s, gt_s = _subset(est, ie), _subset(gt, ig)
+    if len(est_s) == 0:
+        how = ("inside the ground-truth coverage" if method == "interp"
+               else f"within {max_diff_s} s of a ground-truth stamp")
+        raise DataError("association", f"no estimate pose {how}: estimate spans "
+                        f"[{est.t_ns[0]}, {est.t_ns[-1]}] ns, ground truth "
+                        f"[{gt.t_ns[0]}, {gt.t_ns[-1]}] ns (same clock?)")
+    return est_s, gt_s
