@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from lbdu_gtsam.errors import DataError
 
 # Order is the order shown in ``lbdu --help``.
-COMMANDS = ["bench"]
+COMMANDS = ["info", "convert", "eval", "simulate", "features", "train", "integrate", "run", "bench"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,6 +34,11 @@ def main(argv: list[str] | None = None) -> int:
         # Bad input is the user's to fix: a one-line message, never a traceback.
         print(f"lbdu {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # `lbdu ... | head` closed the pipe: not an error worth a traceback. Point
+        # stdout at devnull so the interpreter's final flush does not raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         print(f"lbdu {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -1,0 +1,174 @@
+"""Camera and IMU calibration files: ASL ``sensor.yaml`` and Kalibr chains.
+
+Both are YAML with OpenCV's ``%YAML:1.0`` directive on the first line, which
+PyYAML rejects (it knows only 1.1/1.2), so that line is dropped before parsing.
+
+Frames: ``T_BC`` is the camera pose in the body (= IMU) frame, mapping camera
+coordinates to body coordinates. ASL's ``T_BS`` is the sensor pose in the body
+frame; Kalibr's ``T_cam_imu`` maps IMU to camera coordinates, so
+``T_BC = inv(T_cam_imu)``; OpenVINS-style chains give ``T_imu_cam = T_BC`` directly.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.types import CameraCalib, ImuNoise
+
+_DISTORTION = {"radial-tangential": "radtan", "radtan": "radtan",
+               "equidistant": "equidistant", "equi": "equidistant"}
+_NOISE_KEYS = {"gyro_noise": "gyroscope_noise_density",
+               "accel_noise": "accelerometer_noise_density",
+               "gyro_walk": "gyroscope_random_walk", "accel_walk": "accelerometer_random_walk"}
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that also reads OpenCV's ``!!opencv-matrix`` as a plain mapping."""
+
+
+_Loader.add_constructor("tag:yaml.org,2002:opencv-matrix",
+                        lambda loader, node: loader.construct_mapping(node, deep=True))
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """Parse a YAML mapping, tolerating a leading ``%YAML:1.0`` line."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise DataError(path, "file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(path, f"cannot read as text ({e})") from None
+    # OpenCV writes "%YAML:1.0" (colon, not space); PyYAML refuses it as a directive.
+    text = re.sub(r"\A%YAML[^\n]*\n", "\n", text)  # keeps the line numbers
+    try:
+        doc = yaml.load(text, Loader=_Loader)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        line = mark.line + 1 if mark is not None else None
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise DataError(path, f"invalid YAML: {problem}", line=line) from None
+    if not isinstance(doc, dict):
+        raise DataError(path, "expected a YAML mapping of calibration fields")
+    return doc
+
+
+def _get(doc: dict, key: str, path: Path, what: str) -> Any:
+    if key not in doc:
+        raise DataError(path, f"missing (expected {what})", field=key)
+    return doc[key]
+
+
+def _floats(value: Any, n: int | None, path: Path, field: str, what: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DataError(path, f"expected {what}, got {value!r}", field=field) from None
+    if (n is not None and a.size != n) or not np.all(np.isfinite(a)):
+        raise DataError(path, f"expected {what}, got {value!r}", field=field)
+    return a
+
+
+def _matrix4(value: Any, path: Path, field: str) -> np.ndarray:
+    if isinstance(value, dict):  # ASL / OpenCV form {rows, cols, data}
+        value = value.get("data")
+    T = _floats(value, 16, path, field, "a 4x4 matrix (16 numbers)").reshape(4, 4)
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4):
+        raise DataError(path, "expected a rigid transform (orthonormal rotation, last row "
+                        "0 0 0 1)", field=field)
+    return T
+
+
+def inverse_se3(T: np.ndarray) -> np.ndarray:
+    """Inverse of a 4x4 rigid transform."""
+    R, p = T[:3, :3], T[:3, 3]
+    Ti = np.eye(4)
+    Ti[:3, :3] = R.T
+    Ti[:3, 3] = -R.T @ p
+    return Ti
+
+
+def _camera(doc: dict, path: Path, T_BC: np.ndarray, dist_key: str,
+            rate_hz: float | None) -> CameraCalib:
+    model = _get(doc, "camera_model", path, "'pinhole'")
+    if model != "pinhole":
+        raise DataError(path, f"camera_model {model!r} not supported (expected 'pinhole')",
+                        field="camera_model")
+    dm = _get(doc, "distortion_model", path, "'radial-tangential'/'radtan' or 'equidistant'")
+    if dm not in _DISTORTION:
+        raise DataError(path, f"distortion_model {dm!r} not supported (expected "
+                        "'radial-tangential'/'radtan' or 'equidistant')", field="distortion_model")
+    intr = _floats(_get(doc, "intrinsics", path, "[fx, fy, cx, cy]"), 4, path, "intrinsics",
+                   "[fx, fy, cx, cy] in px")
+    dist = _floats(_get(doc, dist_key, path, "4 distortion coefficients"), 4, path, dist_key,
+                   "4 distortion coefficients")
+    res = _floats(_get(doc, "resolution", path, "[width, height]"), 2, path, "resolution",
+                  "[width, height] in px")
+    return CameraCalib(intr, _DISTORTION[dm], dist, (int(res[0]), int(res[1])), T_BC, rate_hz)
+
+
+def read_asl_camera_yaml(path: str | Path, T_BI: np.ndarray | None = None) -> CameraCalib:
+    """ASL ``cam0/sensor.yaml``. ``T_BI``: the IMU's own ``T_BS`` when not identity.
+
+    The body frame here is the IMU, so the camera pose is ``T_IC = inv(T_BI) T_BS``.
+    """
+    path = Path(path)
+    doc = read_yaml(path)
+    T_BS = _matrix4(_get(doc, "T_BS", path, "the camera pose in the body frame"), path, "T_BS")
+    T_IC = T_BS if T_BI is None else inverse_se3(T_BI) @ T_BS
+    rate = doc.get("rate_hz")
+    rate = float(_floats(rate, 1, path, "rate_hz", "a rate in Hz")) if rate is not None else None
+    return _camera(doc, path, T_IC, "distortion_coefficients", rate)
+
+
+def read_asl_imu_yaml(path: str | Path) -> tuple[ImuNoise, np.ndarray]:
+    """ASL ``imu0/sensor.yaml``: noise densities and ``T_BS`` (identity for EuRoC)."""
+    path = Path(path)
+    doc = read_yaml(path)
+    T_BS = _matrix4(doc["T_BS"], path, "T_BS") if "T_BS" in doc else np.eye(4)
+    return _noise(doc, path), T_BS
+
+
+def _noise(doc: dict, path: Path) -> ImuNoise:
+    vals = {}
+    for name, key in _NOISE_KEYS.items():
+        v = _floats(_get(doc, key, path, "a noise density"), 1, path, key,
+                    "a positive noise density")
+        if v <= 0:
+            raise DataError(path, f"expected a positive noise density, got {float(v)}", field=key)
+        vals[name] = float(v)
+    return ImuNoise(**vals)
+
+
+def read_kalibr_camchain(path: str | Path, cam: str = "cam0") -> CameraCalib:
+    """Kalibr ``*camchain*.yaml`` (``T_cam_imu``) or OpenVINS form (``T_imu_cam``)."""
+    path = Path(path)
+    doc = read_yaml(path)
+    c = _get(doc, cam, path, f"a '{cam}' section")
+    if not isinstance(c, dict):
+        raise DataError(path, "expected a mapping", field=cam)
+    if "T_cam_imu" in c:
+        T_BC = inverse_se3(_matrix4(c["T_cam_imu"], path, f"{cam}.T_cam_imu"))
+    elif "T_imu_cam" in c:
+        T_BC = _matrix4(c["T_imu_cam"], path, f"{cam}.T_imu_cam")
+    else:
+        raise DataError(path, "missing (expected T_cam_imu, IMU to camera, or T_imu_cam)",
+                        field=f"{cam}.T_cam_imu")
+    return _camera(c, path, T_BC, "distortion_coeffs", None)
+
+
+def read_kalibr_imu(path: str | Path, imu: str = "imu0") -> ImuNoise:
+    """Kalibr ``*imu*.yaml``: the four noise densities of ``imu0``."""
+    path = Path(path)
+    doc = read_yaml(path)
+    section = _get(doc, imu, path, f"an '{imu}' section")
+    if not isinstance(section, dict):
+        raise DataError(path, "expected a mapping", field=imu)
+    return _noise(section, path)
