@@ -179,8 +179,10 @@ def load_groundtruth(path: str | Path, *, gt: str = "auto") -> GroundTruth:
 
 
 def detect_dataset(path: Path) -> str:
-    """'euroc' / 'tumvi' from the folder names, else 'unknown'."""
+    """'sim' (``lbdu simulate`` output), 'euroc' / 'tumvi' from the folder names, else 'unknown'."""
     seq = path.parent if path.name == "mav0" else path
+    if (seq / "sim.yaml").is_file():
+        return "sim"
     names = {p.name.lower() for p in [seq, *seq.parents][:3]}
     if "tumvi" in names or seq.name.startswith("dataset-") or (seq / "mav0" / "mocap0").is_dir():
         return "tumvi"
