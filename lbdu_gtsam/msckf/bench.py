@@ -1,0 +1,99 @@
+"""``lbdu bench msckf``: real-time factor of the MSCKF, raw vs learned IMU model, in one run.
+
+On one full EuRoC sequence (default V1_01, or ``--data``) with semi-synthetic
+tracks, the filter runs twice on the same problem: random-walk bias + datasheet
+noise, then the learned bias ODE + learned noise (``--model``; without one, an
+untrained model of the default architecture, which costs the same to evaluate).
+The measurement runs in a child process with BLAS limited to one thread, so the
+numbers are single-core ones. Real-time factor = sequence span / filter time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+SINGLE_THREAD = {k: "1" for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+
+
+def _sequence(args: argparse.Namespace) -> Path:
+    from lbdu_gtsam.errors import DataError
+    root = Path(args.data or os.environ.get("LBDU_DATA", "")) if (args.data or
+                                                                   os.environ.get("LBDU_DATA")) else None
+    if root is None:
+        raise DataError("--data", "give a EuRoC sequence folder (or set LBDU_DATA)")
+    return root / "euroc" / "V1_01_easy" if (root / "euroc" / "V1_01_easy").is_dir() else root
+
+
+def measure(seq_dir: Path, model_dir: Path | None) -> dict:
+    """Run raw and learned on the same sequence and tracks; seconds per stage."""
+    import time
+
+    from lbdu_gtsam.estimator import EstimationProblem
+    from lbdu_gtsam.imu_model import bind
+    from lbdu_gtsam.initial_state import from_ground_truth
+    from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.msckf.filter import run_msckf
+    from lbdu_gtsam.vision.synth import simulate_tracks
+
+    seq = load_sequence(seq_dir)
+    tracks = simulate_tracks(seq, seed=0)
+    if model_dir is None:
+        import torch
+
+        from lbdu_gtsam.models import ImuModel, ModelConfig
+        torch.manual_seed(0)
+        model, model_note = ImuModel(ModelConfig()), "untrained default architecture"
+    else:
+        model, model_note = model_dir, str(model_dir)
+    rows = {}
+    for name, bias, noise in (("raw", "raw", "fixed"), ("learned", "learned", "learned")):
+        t0 = time.perf_counter()
+        bound = bind(seq.imu, model, bias=bias, noise=noise, noise_params=seq.noise)
+        t_bind = time.perf_counter() - t0
+        x0 = from_ground_truth(seq, bound)
+        res = run_msckf(EstimationProblem(seq, bound, tracks, x0, {}))
+        span = float(res.t_ns[-1] - x0.t_ns) * 1e-9
+        t = res.timing_s
+        rows[name] = {"span_s": span, "bind_s": t_bind, **t,
+                      "realtime_factor": span / t["total"],
+                      "features_used": res.diagnostics["features_used"]}
+    return {"sequence": seq.name, "model": model_note,
+            "obs_per_frame": tracks.num_obs / max(tracks.num_frames, 1), "runs": rows}
+
+
+def bench(args: argparse.Namespace) -> int:
+    seq_dir = _sequence(args)
+    cmd = [sys.executable, "-m", "lbdu_gtsam.msckf.bench", str(seq_dir)]
+    if args.model:
+        cmd.append(str(args.model))
+    out = subprocess.run(cmd, env={**os.environ, **SINGLE_THREAD}, capture_output=True, text=True)
+    if out.returncode != 0:
+        sys.stderr.write(out.stderr)
+        return out.returncode
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    if args.json:
+        print(json.dumps(r, indent=2))
+        return 0
+    raw, lrn = r["runs"]["raw"], r["runs"]["learned"]
+    print(f"MSCKF on {r['sequence']} ({raw['span_s']:.1f} s, {r['obs_per_frame']:.0f} obs/frame, "
+          f"semi-synthetic tracks), one BLAS thread; learned model: {r['model']}")
+    print(f"{'stage [s]':<16}{'raw':>10}{'learned':>10}{'ratio':>8}")
+    for k in ("propagation", "bias_model", "update", "total"):
+        print(f"{k:<16}{raw[k]:>10.2f}{lrn[k]:>10.2f}{lrn[k] / raw[k]:>8.2f}")
+    # Binding runs the noise net over the sequence once, before the filter.
+    print(f"{'bind (once)':<16}{raw['bind_s']:>10.2f}{lrn['bind_s']:>10.2f}{'':>8}")
+    print(f"{'real-time factor':<16}{raw['realtime_factor']:>9.1f}x{lrn['realtime_factor']:>9.1f}x"
+          f"{lrn['realtime_factor'] / raw['realtime_factor']:>8.2f}")
+    print(f"learned adds {100 * (lrn['total'] / raw['total'] - 1):.0f}% filter time "
+          "(targets: raw >= 20x real time, learned <= +30%)")
+    return 0
+
+
+if __name__ == "__main__":
+    model_arg = Path(sys.argv[2]) if len(sys.argv) > 2 else None
+    print(json.dumps(measure(Path(sys.argv[1]), model_arg)))

@@ -1,0 +1,96 @@
+"""IMU propagation for the error-state MSCKF: navigation mean and error-state transition.
+
+Error state ``[dtheta, dv, dp, db_g, db_a]`` (15) with the local (right) rotation
+error ``R = R^ Exp(dtheta)`` and additive errors elsewhere. Measurements are held
+constant over each step (zero-order hold), as in training's preintegration:
+
+    R_{k+1} = R_k Exp(w dt),  v_{k+1} = v_k + (R_k a + g) dt,
+    p_{k+1} = p_k + v_k dt + 1/2 (R_k a + g) dt^2,
+
+with ``w, a`` the bias-corrected gyro (rad/s) and accel (m/s^2). All functions
+take a leading batch axis of steps so one camera interval is one numpy call.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lbdu_gtsam import so3
+from lbdu_gtsam.types import GRAVITY_MPS2
+
+G_W = np.array([0.0, 0.0, -GRAVITY_MPS2])
+
+# Error-state layout.
+TH, V, P, BG, BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
+NB = 15
+
+
+def integrate_nav(R_WB: np.ndarray, v_WB: np.ndarray, p_WB: np.ndarray, w_B: np.ndarray,
+                  a_B: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integrate ``n`` steps from one state; returns ``R (n+1,3,3), v (n+1,3), p (n+1,3)``.
+
+    ``w_B`` (n,3) rad/s and ``a_B`` (n,3) m/s^2 are bias-corrected, ``dt_s`` (n,) s.
+    """
+    n = len(dt_s)
+    dR = so3.exp(w_B * dt_s[:, None])
+    R = np.empty((n + 1, 3, 3))
+    R[0] = R_WB
+    for j in range(n):
+        R[j + 1] = R[j] @ dR[j]
+    acc_W = np.einsum("nij,nj->ni", R[:-1], a_B) + G_W
+    dt = dt_s[:, None]
+    v = np.empty((n + 1, 3))
+    v[0] = v_WB
+    v[1:] = v_WB + np.cumsum(acc_W * dt, axis=0)
+    p = np.empty((n + 1, 3))
+    p[0] = p_WB
+    p[1:] = p_WB + np.cumsum(v[:-1] * dt + 0.5 * acc_W * dt * dt, axis=0)
+    return R, v, p
+
+
+def error_dynamics(R_WB: np.ndarray, w_B: np.ndarray, a_B: np.ndarray,
+                   F_bb: np.ndarray) -> np.ndarray:
+    """Continuous error-state Jacobian ``F`` (n,15,15) at zero error.
+
+    ``dtheta' = -w^ dtheta - db_g``, ``dv' = -R a^ dtheta - R db_a``, ``dp' = dv``,
+    ``db' = F_bb db`` with ``F_bb = df/db`` (n,6,6) from the bias model (0 for a walk).
+    """
+    n = len(w_B)
+    F = np.zeros((n, NB, NB))
+    F[:, TH, TH] = -so3.hat(w_B)
+    F[:, TH, BG] = -np.eye(3)
+    F[:, V, TH] = -R_WB @ so3.hat(a_B)
+    F[:, V, BA] = -R_WB
+    F[:, P, V] = np.eye(3)
+    F[:, 9:, 9:] = F_bb
+    return F
+
+
+def transition(R_WB: np.ndarray, w_B: np.ndarray, a_B: np.ndarray, F_bb: np.ndarray,
+               dt_s: np.ndarray) -> np.ndarray:
+    """``Phi = exp(F dt)`` (n,15,15): second-order series, rotation block exact.
+
+    The neglected terms are third order in ``|F| dt`` (about 1e-8 at 200 Hz and
+    1 rad/s); the attitude block uses the exact ``Exp(w dt)^T``.
+    """
+    Fdt = error_dynamics(R_WB, w_B, a_B, F_bb) * dt_s[:, None, None]
+    Phi = np.eye(NB) + Fdt + 0.5 * (Fdt @ Fdt)
+    Phi[:, TH, TH] = np.swapaxes(so3.exp(w_B * dt_s[:, None]), -1, -2)
+    return Phi
+
+
+def process_noise(R_WB: np.ndarray, noise_psd: np.ndarray, bias_walk_psd: np.ndarray,
+                  dt_s: np.ndarray) -> np.ndarray:
+    """``Q_d = G Q_c G^T dt`` (n,15,15), ``Q_c = blkdiag(Q_ng, Q_na, Q_bg, Q_ba)``.
+
+    ``noise_psd`` (n,6) gyro (rad/s)^2/Hz and accel (m/s^2)^2/Hz densities (diagonal),
+    ``bias_walk_psd`` (6,). ``G`` maps ``n_g -> -dtheta'``, ``n_a -> -R dv'``.
+    """
+    n = len(dt_s)
+    dt = dt_s[:, None]
+    Q = np.zeros((n, NB, NB))
+    idx = np.arange(3)
+    Q[:, idx, idx] = noise_psd[:, :3] * dt
+    Q[:, V, V] = np.einsum("nij,nj,nkj->nik", R_WB, noise_psd[:, 3:] * dt, R_WB)
+    Q[:, 9 + np.arange(6), 9 + np.arange(6)] = bias_walk_psd[None, :] * dt
+    return Q

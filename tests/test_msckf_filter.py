@@ -1,0 +1,199 @@
+"""The MSCKF on synthetic data that matches its assumptions: consistency (NEES),
+equivalences, the learned-bias path, visual outage and faulty input."""
+
+from __future__ import annotations
+
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+import msckf_synth
+from lbdu_gtsam import so3
+from lbdu_gtsam.estimator import EstimationProblem, InitialState
+from lbdu_gtsam.imu_model import BoundImuModel, bind_raw, fixed_noise_psd
+from lbdu_gtsam.msckf import MsckfOptions, run_msckf
+from lbdu_gtsam.types import ImuSamples, Sequence
+from lbdu_gtsam.vision.protocols import apply_protocols
+from lbdu_gtsam.vision.tracks import FeatureTracks
+
+
+def _x0(s: msckf_synth.Synthetic, e0: np.ndarray | None = None) -> InitialState:
+    """Truth at the first sample, displaced by ``-e0`` so that truth = x0 boxplus e0."""
+    e0 = np.zeros(15) if e0 is None else e0
+    return InitialState(int(s.seq.imu.t_ns[0]), s.R_WB[0] @ so3.exp(-e0[:3]), s.v_WB[0] - e0[3:6],
+                        s.p_WB[0] - e0[6:9], s.b[0] - e0[9:])
+
+
+def _errors(s: msckf_synth.Synthetic, res) -> np.ndarray:
+    """(M,15) true minus estimate, rotation as the local error ``Log(R^T R_true)``."""
+    k = np.searchsorted(s.seq.imu.t_ns, res.t_ns)
+    R = so3.quat_to_matrix(res.q_WB_wxyz)
+    return np.c_[so3.log(np.swapaxes(R, 1, 2) @ s.R_WB[k]), s.v_WB[k] - res.v_WB,
+                 s.p_WB[k] - res.p_WB, s.b[k] - res.b]
+
+
+def _run(s, model=None, tracks="same", x0=None, **options):
+    model = model or bind_raw(s.seq.imu, s.seq.noise)
+    tracks = s.tracks if isinstance(tracks, str) else tracks
+    return run_msckf(EstimationProblem(s.seq, model, tracks, x0 or _x0(s), options))
+
+
+def test_noise_free_data_is_tracked_exactly():
+    s = msckf_synth.make(5.0, seed=3, sigma_px=0.0, imu_noise=False, n_landmarks=400)
+    res = _run(s, sigma_px=0.1)
+    e = _errors(s, res)
+    assert res.diagnostics["features_used"] > 100
+    assert np.abs(e).max() < 1e-9
+
+
+@pytest.mark.slow
+def test_monte_carlo_nees_lies_in_the_chi2_band():
+    """Average NEES of the pose (6-dof: dtheta, dp) and of the full 15-dof IMU state
+    over M runs; each run starts from an error drawn from the filter's P0."""
+    M, sig0 = 10, np.repeat(MsckfOptions().init_sigma, 3)
+    nees6, nees15 = [], []
+    pose = np.r_[0:3, 6:9]
+    for run in range(M):
+        s = msckf_synth.make(10.0, seed=100 + run, n_landmarks=600)
+        e0 = sig0 * np.random.default_rng(run).standard_normal(15)
+        res = _run(s, x0=_x0(s, e0), store_cov=True)
+        e = _errors(s, res)
+        P = res.diagnostics["P_imu"]
+        nees15.append(np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0]))
+        P6, e6 = P[:, pose][:, :, pose], e[:, pose]
+        nees6.append(np.einsum("ni,ni->n", e6, np.linalg.solve(P6, e6[..., None])[..., 0]))
+    for nees, dof in ((nees6, 6), (nees15, 15)):
+        anees = np.mean(nees, axis=0)                       # over runs, per frame
+        lo, hi = chi2.ppf([0.025, 0.975], dof * M) / M
+        assert lo < anees.mean() < hi, (dof, anees.mean(), lo, hi)
+        assert np.mean((anees > lo) & (anees < hi)) > 0.9
+
+
+def test_zero_bias_ode_equals_the_random_walk_filter():
+    class ZeroOde:
+        """A learned-style ODE whose vector field is zero: b + 0 dt, df/db = 0."""
+
+        def step(self, k, b, dt):
+            return b + np.zeros(6) * dt, np.zeros((6, 6))
+
+    s = msckf_synth.make(4.0, seed=5, n_landmarks=400)
+    raw = bind_raw(s.seq.imu, s.seq.noise)
+    ode = BoundImuModel(s.seq.imu, ZeroOde(), fixed_noise_psd(s.seq.noise, len(s.seq.imu)),
+                        raw.bias_walk_psd)
+    a, b = _run(s, raw), _run(s, ode)
+    for name in ("p_WB", "q_WB_wxyz", "v_WB", "b", "cov_diag"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-12)
+
+
+def test_learned_bias_path_uses_the_model_mean_and_jacobian():
+    """Linear ODE ``f = -b / tau``: IMU-only, the bias mean follows the Euler recursion
+    and its variance the discrete Lyapunov recursion, ``Phi_bb`` being the filter's
+    second-order series of ``exp(-dt/tau)``."""
+    tau = 0.5
+
+    class Decay:
+        def step(self, k, b, dt):
+            return b - b / tau * dt, -np.eye(6) / tau
+
+    s = msckf_synth.make(2.0, seed=6, n_landmarks=10)
+    raw = bind_raw(s.seq.imu, s.seq.noise)
+    model = BoundImuModel(s.seq.imu, Decay(), raw.noise_psd, raw.bias_walk_psd)
+    x0 = _x0(s)
+    res = _run(s, model, tracks=None, x0=x0)
+    n = np.searchsorted(s.seq.imu.t_ns, res.t_ns)           # samples since the start
+    np.testing.assert_allclose(res.b, x0.b * (1 - 0.005 / tau) ** n[:, None], rtol=1e-12)
+    sig_b = np.repeat(MsckfOptions().init_sigma[3:], 3) ** 2
+    x = 0.005 / tau
+    phi2 = (1 - x + x * x / 2) ** 2
+    q = raw.bias_walk_psd * 0.005
+    expected = sig_b * phi2 ** n[:, None] + q * (1 - phi2 ** n[:, None]) / (1 - phi2)
+    np.testing.assert_allclose(res.cov_diag[:, 9:], expected, rtol=1e-9)
+    # The random walk's variance grows instead.
+    res_raw = _run(s, raw, tracks=None, x0=x0)
+    assert np.all(res_raw.cov_diag[-1, 9:] > res.cov_diag[-1, 9:])
+
+
+def test_visual_outage_grows_the_error_and_it_recovers():
+    s = msckf_synth.make(20.0, seed=7, n_landmarks=600)
+    tracks = apply_protocols(s.tracks, s.seq.calib, s.seq.t0_ns, outage=(8.0, 4.0))
+    res = _run(s, tracks=tracks)
+    t = (res.t_ns - s.seq.t0_ns) * 1e-9
+    sig_v = np.sqrt(res.cov_diag[:, 3:6].sum(1))
+    err_v = np.linalg.norm(_errors(s, res)[:, 3:6], axis=1)
+    before, gap_end, after = (t > 7) & (t < 8), (t > 11.5) & (t < 12), (t > 15) & (t < 16)
+    assert sig_v[gap_end].mean() > 3 * sig_v[before].mean()
+    assert sig_v[after].mean() < 0.5 * sig_v[gap_end].mean()
+    assert err_v[gap_end].mean() > err_v[before].mean()
+    assert err_v[after].mean() < err_v[gap_end].mean()
+    sig_p = np.sqrt(res.cov_diag[:, 6:9].sum(1))
+    assert sig_p[gap_end].mean() > sig_p[before].mean()
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    s = msckf_synth.make(8.0, seed=8, n_landmarks=500)
+    res = _run(s)
+    return s, float(np.linalg.norm(_errors(s, res)[-1, 6:9]))
+
+
+def _final_pos_err(s, res) -> float:
+    return float(np.linalg.norm(_errors(s, res)[-1, 6:9]))
+
+
+def test_dropped_imu_samples_warn_and_do_not_diverge(nominal):
+    s, err_nominal = nominal
+    t = s.seq.imu.t_ns
+    keep = np.ones(len(t), bool)
+    for start, n in ((300, 20), (900, 8), (1200, 19)):    # gaps up to 0.1 s
+        keep[start:start + n] = False
+    imu = ImuSamples(t[keep], s.seq.imu.gyro_radps[keep], s.seq.imu.accel_mps2[keep])
+    seq = Sequence("gappy", s.seq.path, imu, s.seq.noise, s.seq.gt, s.seq.cam_t_ns, None,
+                   s.seq.calib, "sim")
+    with pytest.warns(UserWarning, match="gap"):
+        res = run_msckf(EstimationProblem(seq, bind_raw(imu, seq.noise), s.tracks, _x0(s), {}))
+    assert len(res.t_ns) == s.tracks.num_frames
+    assert _final_pos_err(s, res) < max(3 * err_nominal, 0.1)
+
+
+def test_duplicated_and_out_of_order_frames_are_skipped(nominal):
+    s, err_nominal = nominal
+    tr = s.tracks
+    off = tr.frame_slices()
+    order = list(range(tr.num_frames))
+    order.insert(41, 40)                      # frame 40 twice
+    i = order.index(60)
+    order[i], order[i + 1] = order[i + 1], order[i]   # frames 60 and 61 swapped
+    rows = np.concatenate([np.arange(off[f], off[f + 1]) for f in order])
+    new_frame = np.concatenate([np.full(off[f + 1] - off[f], i) for i, f in enumerate(order)])
+    bad = FeatureTracks(tr.frame_t_ns[order], new_frame, tr.obs_track[rows], tr.uv_px[rows],
+                        tr.xy_norm[rows])
+    with pytest.warns(UserWarning, match="out of order"):
+        res = _run(s, tracks=bad)
+    assert np.all(np.diff(res.t_ns) > 0)
+    # The duplicate and the late frame 60 lose their features; every camera stamp
+    # still gets an estimate.
+    np.testing.assert_array_equal(res.t_ns, s.seq.cam_t_ns)
+    assert _final_pos_err(s, res) < max(3 * err_nominal, 0.1)
+
+
+def test_nan_feature_observations_are_dropped(nominal):
+    s, err_nominal = nominal
+    tr = s.tracks
+    xy = tr.xy_norm.copy()
+    xy[tr.obs_track == tr.obs_track[500]] = np.nan       # one whole track
+    xy[::97, 1] = np.nan                                 # and scattered ones
+    bad = FeatureTracks(tr.frame_t_ns, tr.obs_frame, tr.obs_track, tr.uv_px, xy)
+    with pytest.warns(UserWarning, match="NaN"):
+        res = _run(s, tracks=bad)
+    assert res.diagnostics["nan_observations"] == int(np.isnan(xy).any(1).sum())
+    assert np.all(np.isfinite(res.p_WB))
+    assert _final_pos_err(s, res) < max(3 * err_nominal, 0.1)
+
+
+def test_no_features_runs_imu_only():
+    s = msckf_synth.make(3.0, seed=9, n_landmarks=10)
+    empty = s.tracks.select(np.zeros(s.tracks.num_obs, bool))
+    res = _run(s, tracks=empty)
+    assert len(res.t_ns) == empty.num_frames and res.diagnostics["features_used"] == 0
+    assert np.all(np.diff(res.cov_diag[:, 6]) > 0)      # position variance only grows

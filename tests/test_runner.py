@@ -1,0 +1,80 @@
+"""``lbdu run`` / ``lbdu_gtsam.runner``: one problem, any estimator, outputs on disk."""
+
+from __future__ import annotations
+
+import importlib
+import json
+
+import numpy as np
+import pytest
+
+from lbdu_gtsam.cli import main
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.io.tum import read_tum
+from lbdu_gtsam.runner import ESTIMATORS, RunConfig, build_problem, load_estimator
+from lbdu_gtsam.sim.simulate import simulate
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "seq"
+    simulate(out, duration_s=12.0, seed=3)
+    return out
+
+
+def test_registry_entries_resolve_to_functions():
+    for name, target in ESTIMATORS.items():
+        module, func = target.split(":")
+        assert callable(getattr(importlib.import_module(module), func)), name
+    with pytest.raises(DataError, match="unknown estimator"):
+        load_estimator("nope")
+
+
+def test_lbdu_run_writes_trajectory_metrics_covariance_and_timing(sim_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "--estimator", "msckf", "--data", str(sim_dir), "--vision", "simulate",
+                 "--seed", "1", "--duration", "6", "--out", str(out)]) == 0
+    assert "APE" in capsys.readouterr().out
+    traj = read_tum(out / "trajectory.tum")
+    cov = np.load(out / "cov_diag.npy")
+    assert cov.shape == (len(traj), 15) and np.all(cov > 0)
+    span = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9
+    assert 5.9 <= span <= 6.0
+    metrics = json.loads((out / "metrics.json").read_text())
+    # Simulated data, GT start: cm-level position; the yaw drifts while the simulated
+    # platform stands still (vertical gyro bias unobservable at rest, b0 = 0 by rule).
+    assert metrics["ape_m"] < 0.1 and metrics["aoe_deg"] < 3.0
+    timing = json.loads((out / "timing.json").read_text())
+    assert timing["realtime_factor"] > 1 and timing["propagation"] > 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["config"]["estimator"] == "msckf" and run["notes"]["init"] == "gt"
+
+
+def test_static_init_is_gravity_aligned(sim_dir):
+    from lbdu_gtsam.types import GRAVITY_MPS2
+    pb, _ = build_problem(RunConfig(data=sim_dir, vision="none", init="static"))
+    rest = slice(0, 200)
+    f_W = pb.x0.R_WB @ pb.seq.imu.accel_mps2[rest].mean(0)
+    np.testing.assert_allclose(f_W / np.linalg.norm(f_W), [0, 0, 1], atol=1e-12)
+    assert abs(np.linalg.norm(f_W) - GRAVITY_MPS2) < 0.5
+    np.testing.assert_array_equal(pb.x0.v_WB, 0.0)
+
+
+def test_bad_options_are_data_errors(sim_dir, tmp_path, capsys):
+    assert main(["run", "--data", str(sim_dir), "--vision", "bogus", "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "expected simulate" in capsys.readouterr().err
+    assert main(["run", "--data", str(sim_dir), "--bias", "learned", "--out",
+                 str(tmp_path / "y")]) == 2
+    assert "model directory" in capsys.readouterr().err
+
+
+def test_real_v1_01_eqvio_tracks(euroc_root, tmp_path):
+    """The 30 s of real front-end tracks on V1_01 (outliers included)."""
+    from lbdu_gtsam.runner import run
+    seq = euroc_root / "V1_01_easy"
+    cfg = RunConfig(data=seq, vision=f"tracks:{seq / 'feature_tracks_eqvio_30s.csv'}")
+    result, metrics = run(cfg, tmp_path)
+    assert 29.9 < (result.t_ns[-1] - result.t_ns[0]) * 1e-9 < 30.1
+    assert result.diagnostics["features_gated"] > 0       # the known association errors
+    assert metrics["ape_m"] < 0.2 and metrics["aoe_deg"] < 3.0
