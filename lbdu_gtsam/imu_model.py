@@ -12,18 +12,27 @@ per-sample inputs so the estimators' inner loops do no model bookkeeping.
 - ``bias_walk_psd`` (6,): the fixed bias diffusion, (rad/s^2)^2/Hz and (m/s^3)^2/Hz,
   kept in every mode.
 
-The learned implementations (neural ODE, uncertainty network) plug in through
-:class:`BiasDynamics` and :class:`NoiseDensities`; see ``lbdu_gtsam.models``.
+The learned implementations (neural ODE, uncertainty network of
+``lbdu_gtsam.models``) plug in through :class:`LearnedBiasDynamics` and
+:func:`learned_noise_psd`; :func:`bind` picks the modes from a model directory.
+The bias ODE's per-sample step runs in numpy on weights extracted once (a torch
+call per sample costs ~50-100 us; this path is a few us at width 64), with the
+input-dependent part of the first layer precomputed for the whole sequence.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from lbdu_gtsam.spline import knot_slopes
 from lbdu_gtsam.types import ImuNoise, ImuSamples, seconds
+
+if TYPE_CHECKING:
+    from lbdu_gtsam.models import ImuModel
 
 
 class BiasDynamics(Protocol):
@@ -83,7 +92,123 @@ class BoundImuModel:
         return np.asarray(traj), Phi
 
 
+def bias_walk_psd(noise: ImuNoise) -> np.ndarray:
+    """(6,) datasheet bias diffusion densities squared."""
+    return np.r_[np.full(3, noise.gyro_walk ** 2), np.full(3, noise.accel_walk ** 2)]
+
+
 def bind_raw(imu: ImuSamples, noise: ImuNoise) -> BoundImuModel:
     """The classic model: random-walk bias, datasheet noise."""
-    walk = np.r_[np.full(3, noise.gyro_walk ** 2), np.full(3, noise.accel_walk ** 2)]
-    return BoundImuModel(imu, RandomWalkBias(), fixed_noise_psd(noise, len(imu)), walk)
+    return BoundImuModel(imu, RandomWalkBias(), fixed_noise_psd(noise, len(imu)),
+                         bias_walk_psd(noise))
+
+
+def imu_inputs(imu: ImuSamples) -> np.ndarray:
+    """``s = [u, u']`` (N, 12): raw samples and their causal spline knot slopes."""
+    u = np.c_[imu.gyro_radps, imu.accel_mps2]
+    return np.c_[u, knot_slopes(seconds(imu.t_ns, int(imu.t_ns[0])), u)]
+
+
+class _ResMLPNumpy:
+    """Numpy twin of :class:`lbdu_gtsam.models.ResMLP` for one bias half, with the
+    input-dependent first-layer term ``W_in[:, 3:] z_s + b_in`` precomputed per sample."""
+
+    def __init__(self, mlp, zs: np.ndarray, b_scale: float, rate_scale: float) -> None:
+        def np_(t):
+            return t.detach().cpu().double().numpy()
+        W_in = np_(mlp.inp.weight)
+        self.W_b = W_in[:, :3] / b_scale
+        self.pre0 = zs @ W_in[:, 3:].T + np_(mlp.inp.bias)  # (N, width)
+        self.blocks = [(np_(l1.weight), np_(l1.bias), np_(l2.weight), np_(l2.bias))
+                       for l1, l2 in zip(mlp.l1, mlp.l2)]
+        self.W_out = np_(mlp.out.weight) * rate_scale
+        self.b_out = np_(mlp.out.bias) * rate_scale
+
+    def __call__(self, k: int, b: np.ndarray, jac: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
+        x = self.W_b @ b + self.pre0[k]
+        dx = self.W_b if jac else None
+        for W1, b1, W2, b2 in self.blocks:
+            t = np.tanh(W1 @ x + b1)
+            x = x + W2 @ t + b2
+            if jac:
+                dx = dx + W2 @ ((1.0 - t * t)[:, None] * (W1 @ dx))
+        t = np.tanh(x)
+        f = self.W_out @ t + self.b_out
+        return f, (self.W_out @ ((1.0 - t * t)[:, None] * dx) if jac else None)
+
+
+class LearnedBiasDynamics:
+    """The learned bias ODE bound to one sequence (numpy, per-sample Euler step)."""
+
+    def __init__(self, model: "ImuModel", imu: ImuSamples) -> None:
+        ode = model.bias
+        s = imu_inputs(imu)
+        zs = (s - ode.in_mean.double().numpy()) / ode.in_std.double().numpy()
+        bs, rs = ode.bias_scale.double().numpy(), ode.rate_scale.double().numpy()
+        self._g = _ResMLPNumpy(ode.f_g, zs, float(bs[0]), float(rs[0]))
+        self._a = _ResMLPNumpy(ode.f_a, zs, float(bs[1]), float(rs[1]))
+        self._dt = np.diff(seconds(imu.t_ns, int(imu.t_ns[0])))
+
+    def rate(self, k: int, b: np.ndarray, jac: bool = True
+             ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``f(b, t_k)`` (6,) and, with ``jac``, ``df/db`` (6,6) (block diagonal)."""
+        fg, Jg = self._g(k, b[:3], jac)
+        fa, Ja = self._a(k, b[3:], jac)
+        F = None
+        if jac:
+            F = np.zeros((6, 6))
+            F[:3, :3], F[3:, 3:] = Jg, Ja
+        return np.r_[fg, fa], F
+
+    def step(self, k: int, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        f, F = self.rate(k, b)
+        return b + f * dt, F
+
+    def trajectory(self, b0: np.ndarray, k0: int = 0, k1: int | None = None) -> np.ndarray:
+        """Biases (k1-k0+1, 6) at samples k0..k1 by Euler from ``b0`` (no Jacobians)."""
+        k1 = len(self._g.pre0) - 1 if k1 is None else k1
+        out = np.empty((k1 - k0 + 1, 6))
+        b = np.asarray(b0, dtype=float)
+        out[0] = b
+        for j, k in enumerate(range(k0, k1), 1):
+            f, _ = self.rate(k, b, jac=False)
+            b = b + f * self._dt[k]
+            out[j] = b
+        return out
+
+
+def learned_noise_psd(model: "ImuModel", imu: ImuSamples) -> np.ndarray:
+    """(N, 6) per-sample densities squared from the uncertainty net, run once."""
+    import torch
+
+    dtype = model.cfg.torch_dtype
+    u = torch.as_tensor(np.c_[imu.gyro_radps, imu.accel_mps2], dtype=dtype)
+    with torch.no_grad():
+        return np.exp(model.noise(u).double().numpy())
+
+
+def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = "raw",
+         noise: str = "fixed", noise_params: ImuNoise) -> BoundImuModel:
+    """Bind a model to one sequence.
+
+    ``bias``: 'raw' (random walk, f = 0) or 'learned' (the ODE); ``noise``: 'fixed'
+    (datasheet ``noise_params``) or 'learned' (the uncertainty net). ``model`` is a
+    model directory (``lbdu train``) or a loaded :class:`~lbdu_gtsam.models.ImuModel`;
+    it may be None only for 'raw' + 'fixed'. The bias diffusion stays at the
+    datasheet value in every mode.
+    """
+    if bias not in ("raw", "learned"):
+        raise ValueError(f"bias must be 'raw' or 'learned', got {bias!r}")
+    if noise not in ("fixed", "learned"):
+        raise ValueError(f"noise must be 'fixed' or 'learned', got {noise!r}")
+    if bias == "raw" and noise == "fixed":
+        return bind_raw(imu, noise_params)
+    if model is None:
+        raise ValueError(f"bias={bias!r}, noise={noise!r} needs a model directory")
+    if isinstance(model, (str, Path)):
+        from lbdu_gtsam.model_dir import load_model
+        model = load_model(model)
+    dyn = LearnedBiasDynamics(model, imu) if bias == "learned" else RandomWalkBias()
+    psd = learned_noise_psd(model, imu) if noise == "learned" else fixed_noise_psd(noise_params, len(imu))
+    return BoundImuModel(imu, dyn, psd, bias_walk_psd(noise_params))

@@ -6,7 +6,12 @@ import argparse
 import importlib
 
 # name -> "module:function"; each function takes the parsed args and prints its table.
-BENCHES: dict[str, str] = {}
+BENCHES: dict[str, str] = {
+    "msckf": "lbdu_gtsam.msckf.bench:bench",
+    "train": "lbdu_gtsam.bench_models:bench_train",
+    "models": "lbdu_gtsam.bench_models:bench_models",
+    "smoother": "lbdu_gtsam.smoother.bench:bench",
+}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

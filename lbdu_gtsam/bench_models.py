@@ -1,0 +1,141 @@
+"""Benchmarks of the learned IMU models (``lbdu bench train``, ``lbdu bench models``).
+
+Shapes, not data, set these costs, so both run on synthetic IMU streams (with
+``--model`` the per-sample costs use that model's weights and width).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+
+def _synthetic(n: int, seed: int = 0):
+    from lbdu_gtsam import so3
+    from lbdu_gtsam.training.data import TrainSeq
+    from lbdu_gtsam.imu_model import imu_inputs
+    from lbdu_gtsam.types import ImuSamples
+
+    r = np.random.default_rng(seed)
+    t_ns = np.arange(n, dtype=np.int64) * 5_000_000
+    u = np.c_[0.3 * r.normal(size=(n, 3)), r.normal(size=(n, 3)) + [0, 0, 9.81]]
+    R = np.tile(np.eye(3), (n, 1, 1)) @ so3.exp(np.array([0.1, 0.2, 0.3]))
+    q = TrainSeq("synthetic", t_ns, u, imu_inputs(ImuSamples(t_ns, u[:, :3], u[:, 3:])),
+                 np.full(n - 1, 0.005), R, np.zeros((n, 3)), np.zeros((n, 3)), np.zeros(6), True)
+    return q
+
+
+def _timeit(fn, reps: int) -> float:
+    fn()  # warm-up
+    t = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    return (time.perf_counter() - t) / reps
+
+
+def bench_train(args: argparse.Namespace) -> int:
+    """Training throughput (windows/s) per stage and preset, a few steps each."""
+    import torch
+
+    from lbdu_gtsam.training import trainer
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    torch.set_num_threads(2)
+    seq = _synthetic(20_000)
+    rows = []
+    for name in ("cpu-quick", "paper"):
+        pre = trainer.PRESETS[name]
+        model = trainer.new_model([seq], pre, EUROC_NOISE, "euroc")
+        dtype = model.cfg.torch_dtype
+        seqs_u = [torch.as_tensor(seq.u, dtype=dtype)]
+        for stage in trainer.STAGES:
+            n = pre.noise_window if stage == "noise" else pre.window
+            L = n if stage == "noise" else n * pre.chunk_windows
+            per = pre.noise_batch if stage == "noise" else max(pre.batch // pre.chunk_windows, 1)
+            ch = trainer.make_chunks([seq], L, n, dtype)
+            opts = trainer._optimizers(model, stage, pre)
+            idx = torch.arange(per)
+            b0 = torch.zeros(per, 6, dtype=dtype)
+
+            def step():
+                ls = trainer._stage_step(model, stage, pre, ch, idx, b0, seqs_u)
+                for k, o in opts.items():
+                    o.zero_grad()
+                    ls[k].backward()
+                    o.step()
+            s = _timeit(step, 1)
+            windows = per * (L // n)
+            rows.append({"preset": name, "stage": stage, "width": pre.width, "windows": windows,
+                         "s_per_step": s, "windows_per_s": windows / s})
+    base = rows[0]["windows_per_s"]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    print(f"{'preset':10} {'stage':6} {'width':>5} {'win/step':>8} {'s/step':>8} {'windows/s':>10} {'vs quick gyro':>13}")
+    for r in rows:
+        print(f"{r['preset']:10} {r['stage']:6} {r['width']:5d} {r['windows']:8d} "
+              f"{r['s_per_step']:8.3f} {r['windows_per_s']:10.0f} {r['windows_per_s'] / base:13.3f}")
+    return 0
+
+
+def bench_models(args: argparse.Namespace) -> int:
+    """Per-IMU-sample inference cost: raw path, numpy ODE step, torch ODE step, noise net."""
+    import torch
+
+    from lbdu_gtsam.imu_model import LearnedBiasDynamics, RandomWalkBias, imu_inputs, learned_noise_psd
+    from lbdu_gtsam.models import ImuModel, ModelConfig, bias_jacobian
+    from lbdu_gtsam.training.trainer import PRESETS
+    from lbdu_gtsam.types import ImuSamples
+
+    torch.set_num_threads(1)  # an estimator's per-sample calls run on one thread
+    if args.model:
+        from lbdu_gtsam.model_dir import load_model
+        model = load_model(args.model)
+    else:
+        pre = PRESETS["cpu-quick"]
+        torch.manual_seed(0)
+        model = ImuModel(ModelConfig(width=pre.width, noise_hidden=pre.noise_hidden,
+                                     in_std=[0.3] * 3 + [1.0] * 3 + [50.0] * 6)).eval()
+        with torch.no_grad():  # untrained last layers are zero; time a non-trivial field
+            for p in model.bias.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+    q = _synthetic(20_000)
+    imu = ImuSamples(q.t_ns, q.u[:, :3], q.u[:, 3:])
+    dyn, raw = LearnedBiasDynamics(model, imu), RandomWalkBias()
+    b = np.r_[0.0, 0.02, 0.08, 0.0, 0.1, 0.0]
+    s = torch.as_tensor(imu_inputs(imu), dtype=model.cfg.torch_dtype)
+    bt = torch.as_tensor(b, dtype=model.cfg.torch_dtype)
+    ks = iter(range(10**9))
+    reps = 2000
+
+    def torch_step():
+        k = next(ks) % 20_000
+        with torch.no_grad():
+            model.bias(bt, s[k])
+
+    def torch_step_jac():
+        k = next(ks) % 20_000
+        bias_jacobian(model.bias, bt, s[k])
+    n_noise = 20_000
+    rows = [
+        ("raw (random walk) step", _timeit(lambda: raw.step(next(ks) % 20_000, b, 0.005), reps)),
+        ("learned ODE step, numpy (+df/db)", _timeit(lambda: dyn.step(next(ks) % 20_000, b, 0.005), reps)),
+        ("learned ODE rate, numpy (no jac)", _timeit(lambda: dyn.rate(next(ks) % 20_000, b, False), reps)),
+        ("learned ODE rate, torch", _timeit(torch_step, reps)),
+        ("learned ODE df/db, torch jacrev", _timeit(torch_step_jac, 200)),
+        ("uncertainty net, per sample (bind)", _timeit(lambda: learned_noise_psd(model, imu), 1) / n_noise),
+    ]
+    base = rows[0][1]
+    if args.json:
+        print(json.dumps([{"what": w, "us_per_sample": t * 1e6, "vs_raw": t / base} for w, t in rows],
+                         indent=2))
+        return 0
+    print(f"model width {model.cfg.width}, noise hidden {model.cfg.noise_hidden}, "
+          f"{model.cfg.dtype}; 1 torch thread")
+    print(f"{'per IMU sample':38} {'us':>9} {'vs raw':>9}")
+    for w, t in rows:
+        print(f"{w:38} {t * 1e6:9.2f} {t / base:9.1f}")
+    return 0

@@ -1,0 +1,54 @@
+"""``lbdu train``: fit the learned IMU models (three stages) on a dataset's train split."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train bias ODE, uncertainty model and Linear baseline")
+    p.add_argument("--data", required=True, help="dataset root holding the split's sequence folders")
+    p.add_argument("--dataset", required=True, choices=["euroc", "tumvi"])
+    p.add_argument("--stages", default="gyro,accel,noise",
+                   help="comma-separated, in order (default: gyro,accel,noise)")
+    p.add_argument("--preset", default="cpu-quick", choices=["cpu-quick", "paper"])
+    p.add_argument("--out", required=True, help="run directory (model directory + checkpoint)")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.set_defaults(func=run)
+
+
+def find_split(data: Path, dataset: str, part: str) -> list[Path]:
+    """Folders of the split's sequences under ``data`` (searched recursively)."""
+    from lbdu_gtsam.errors import DataError
+    from lbdu_gtsam.io.asl import find_sequences
+    from lbdu_gtsam.training.splits import split
+
+    found = {p.name: p for p in find_sequences(data)}
+    names = split(dataset, part)
+    missing = [n for n in names if n not in found]
+    if missing:
+        raise DataError(data, f"{dataset} {part} split needs {', '.join(missing)} (not found below)")
+    return [found[n] for n in names]
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.training.data import prepare
+    from lbdu_gtsam.training.trainer import PRESETS, STAGES, train
+
+    torch.set_num_threads(args.threads)
+    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        raise SystemExit(f"lbdu train: unknown stage(s) {bad}; choose from {list(STAGES)}")
+    seqs = [load_sequence(p) for p in find_split(Path(args.data), args.dataset, "train")]
+    train([prepare(s) for s in seqs], args.out, stages=stages, preset=PRESETS[args.preset],
+          noise=seqs[0].noise, dataset=args.dataset, seed=args.seed, resume=args.resume,
+          meta={"data": str(args.data)})
+    print(f"model directory: {args.out}")
+    return 0

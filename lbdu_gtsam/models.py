@@ -1,0 +1,195 @@
+"""Learned IMU models (torch): bias ODE, uncertainty network, linear calibration baseline.
+
+Inputs are the raw IMU ``u = [w~ (rad/s), a~ (m/s^2)]`` at the samples and the
+causal spline slopes ``u'`` (:func:`lbdu_gtsam.spline.knot_slopes`), stacked as
+``s = [u, u']`` (..., 12). Every scale below is fixed in :class:`ModelConfig`
+(``config.json`` of a model directory), so the estimators see the same network.
+
+- :class:`BiasODE`: ``db/dt = f(b, S, S')`` with separate residual MLPs ``f_g``
+  (reads ``b_g``) and ``f_a`` (reads ``b_a``), so ``df/db`` is block diagonal.
+  Inputs are normalized (``b / bias_scale``, ``(s - in_mean) / in_std``); the
+  output is ``rate_scale * MLP`` because bias rates are tiny (1e-5..1e-3 per s)
+  and Adam steps of O(lr) on O(1) weights would otherwise be far too coarse.
+  The last layer starts at zero: the untrained model is a constant bias.
+- :class:`UncertaintyNet`: for every sample ``k`` a causal window of the last
+  ``noise_window`` raw samples (left-padded by repeating the first) goes through
+  a Conv1d, two GRU layers and decoders ``D_g``, ``D_a``; output
+  ``log psd_k`` (6,) of the continuous-time densities squared, as an offset from
+  ``log(datasheet density^2)``; the decoders' last layers start at zero, so the
+  untrained model is the fixed-noise model.
+- :class:`LinearCalib`: ``w = A_g w~ + c_g``, ``a = A_a a~ + c_a`` (the paper's
+  "Linear" baseline).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+
+
+@dataclass
+class ModelConfig:
+    """Architecture and fixed scales; saved as ``config.json``."""
+
+    dataset: str = "euroc"
+    width: int = 64                      # hidden width of f_g, f_a (paper: 512)
+    # Normalization of s = [w~, a~, w~', a~'] (12,): data statistics of the training set.
+    in_mean: list[float] = field(default_factory=lambda: [0.0] * 12)
+    in_std: list[float] = field(default_factory=lambda: [1.0] * 12)
+    bias_scale: tuple[float, float] = (0.05, 0.2)     # rad/s, m/s^2
+    rate_scale: tuple[float, float] = (1e-3, 1e-2)    # rad/s^2, m/s^3 per unit MLP output
+    noise_window: int = 16               # samples seen by the uncertainty encoder
+    noise_hidden: int = 32
+    # log of the datasheet densities squared, gyro x3 then accel x3.
+    noise_log_psd0: list[float] = field(default_factory=lambda: [0.0] * 6)
+    dtype: str = "float64"
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        d["bias_scale"] = tuple(d["bias_scale"])
+        d["rate_scale"] = tuple(d["rate_scale"])
+        return cls(**d)
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return {"float32": torch.float32, "float64": torch.float64}[self.dtype]
+
+
+def _f64(x) -> torch.Tensor:
+    # Buffers start in float64 so the config's values survive .to(float64) unrounded.
+    return torch.tensor(x, dtype=torch.float64)
+
+
+class ResMLP(nn.Module):
+    """``y = W_out tanh(x2) + b_out``, ``x_{j+1} = x_j + L2_j(tanh(L1_j(x_j)))``, ``x0 = L_in(z)``."""
+
+    def __init__(self, n_in: int, width: int, n_out: int, blocks: int = 2) -> None:
+        super().__init__()
+        self.inp = nn.Linear(n_in, width)
+        self.l1 = nn.ModuleList(nn.Linear(width, width) for _ in range(blocks))
+        self.l2 = nn.ModuleList(nn.Linear(width, width) for _ in range(blocks))
+        self.out = nn.Linear(width, n_out)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        x = self.inp(z)
+        for l1, l2 in zip(self.l1, self.l2):
+            x = x + l2(torch.tanh(l1(x)))
+        return self.out(torch.tanh(x))
+
+
+class BiasODE(nn.Module):
+    """``f(b, s)`` (..., 6) for biases ``b`` (..., 6) and inputs ``s`` (..., 12)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.f_g = ResMLP(15, cfg.width, 3)
+        self.f_a = ResMLP(15, cfg.width, 3)
+        self.register_buffer("in_mean", _f64(cfg.in_mean))
+        self.register_buffer("in_std", _f64(cfg.in_std))
+        self.register_buffer("bias_scale", _f64(cfg.bias_scale))
+        self.register_buffer("rate_scale", _f64(cfg.rate_scale))
+
+    def forward(self, b: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        zs = (s - self.in_mean) / self.in_std
+        zg = torch.cat([b[..., :3] / self.bias_scale[0], zs], -1)
+        za = torch.cat([b[..., 3:] / self.bias_scale[1], zs], -1)
+        return torch.cat([self.rate_scale[0] * self.f_g(zg),
+                          self.rate_scale[1] * self.f_a(za)], -1)
+
+    def rollout(self, b0: torch.Tensor, s: torch.Tensor, dt: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Explicit Euler ``b_{k+1} = b_k + f(b_k, s_k) dt_k`` over ``s`` (B, L, 12),
+        ``dt`` (B, L) s from ``b0`` (B, 6).
+
+        Returns biases at the L input samples (B, L, 6) (``b_0 = b0``) and the rates
+        ``f_k`` (B, L, 6) used for the curvature regularizer.
+        """
+        b = b0
+        bs, fs = [], []
+        for k in range(s.shape[-2]):
+            f = self(b, s[..., k, :])
+            bs.append(b)
+            fs.append(f)
+            b = b + f * dt[..., k, None]
+        return torch.stack(bs, -2), torch.stack(fs, -2)
+
+
+class UncertaintyNet(nn.Module):
+    """Per-sample ``log psd`` (..., N, 6) from raw IMU ``u`` (..., N, 6) (see module doc)."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        h = cfg.noise_hidden
+        self.window = cfg.noise_window
+        self.conv = nn.Conv1d(6, h, kernel_size=3)
+        self.gru = nn.GRU(h, h, num_layers=2, batch_first=True)
+        self.d_g = nn.Sequential(nn.Linear(h, h), nn.Tanh(), nn.Linear(h, 3))
+        self.d_a = nn.Sequential(nn.Linear(h, h), nn.Tanh(), nn.Linear(h, 3))
+        for dec in (self.d_g, self.d_a):
+            nn.init.zeros_(dec[2].weight)
+            nn.init.zeros_(dec[2].bias)
+        # The decoders predict the offset from the datasheet log-density.
+        self.register_buffer("log_psd0", _f64(cfg.noise_log_psd0))
+        self.register_buffer("u_mean", _f64(cfg.in_mean[:6]))
+        self.register_buffer("u_std", _f64(cfg.in_std[:6]))
+
+    def encode(self, windows: torch.Tensor) -> torch.Tensor:
+        """``windows`` (M, W, 6) raw samples, oldest first -> ``log psd`` (M, 6)."""
+        z = (windows - self.u_mean) / self.u_std
+        x = torch.nn.functional.gelu(self.conv(z.transpose(1, 2))).transpose(1, 2)
+        _, h = self.gru(x)
+        h = h[-1]
+        return torch.cat([self.d_g(h), self.d_a(h)], -1) + self.log_psd0
+
+    def windows(self, u: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Causal windows ending at samples ``k`` (any shape) of one sequence ``u`` (N, 6);
+        indices before 0 repeat the first sample (left padding only)."""
+        idx = (k[..., None] - self.window + 1
+               + torch.arange(self.window, device=u.device)).clamp_min(0)
+        return u[idx]
+
+    def forward(self, u: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
+        """``log psd`` (N, 6) at every sample of one sequence ``u`` (N, 6)."""
+        k = torch.arange(u.shape[0], device=u.device)
+        return torch.cat([self.encode(self.windows(u, kk)) for kk in k.split(chunk)], 0)
+
+
+class LinearCalib(nn.Module):
+    """``[w, a] = [A_g w~ + c_g, A_a a~ + c_a]`` for raw ``u`` (..., 6); starts at identity."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.A_g = nn.Parameter(torch.eye(3))
+        self.c_g = nn.Parameter(torch.zeros(3))
+        self.A_a = nn.Parameter(torch.eye(3))
+        self.c_a = nn.Parameter(torch.zeros(3))
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        w = u[..., :3] @ self.A_g.T + self.c_g
+        a = u[..., 3:] @ self.A_a.T + self.c_a
+        return torch.cat([w, a], -1)
+
+
+class ImuModel(nn.Module):
+    """Everything one model directory holds."""
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.bias = BiasODE(cfg)
+        self.noise = UncertaintyNet(cfg)
+        self.linear = LinearCalib()
+        self.to(cfg.torch_dtype)
+
+
+def bias_jacobian(ode: BiasODE, b: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """``df/db`` (6, 6) at one state ``b`` (6,), input ``s`` (12,), by autodiff."""
+    return torch.func.jacrev(lambda bb: ode(bb, s))(b)

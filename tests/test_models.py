@@ -1,0 +1,133 @@
+"""Learned models: bias ODE (torch vs the estimators' numpy path), uncertainty net, model dir."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.imu_model import LearnedBiasDynamics, bind, bind_raw, fixed_noise_psd, imu_inputs
+from lbdu_gtsam.model_dir import load_model, save_model
+from lbdu_gtsam.models import ImuModel, ModelConfig, bias_jacobian
+from lbdu_gtsam.types import EUROC_NOISE, ImuSamples
+
+torch.set_num_threads(1)
+LOG_PSD0 = np.log([EUROC_NOISE.gyro_noise ** 2] * 3 + [EUROC_NOISE.accel_noise ** 2] * 3).tolist()
+
+
+def _imu(n=120, seed=0):
+    r = np.random.default_rng(seed)
+    t_ns = 1_000_000_000 + np.cumsum(r.integers(4_900_000, 5_100_000, n)).astype(np.int64)
+    return ImuSamples(t_ns, 0.3 * r.normal(size=(n, 3)) + [0.0, 0.02, 0.08],
+                      r.normal(size=(n, 3)) + [0.0, 0.0, 9.81])
+
+
+def _model(trained=False, seed=0):
+    torch.manual_seed(seed)
+    m = ImuModel(ModelConfig(width=16, in_mean=[0.0] * 6 + [0.0] * 6,
+                             in_std=[0.3] * 3 + [1.0] * 3 + [50.0] * 6, noise_hidden=8,
+                             noise_log_psd0=LOG_PSD0))
+    if trained:  # what training does: the zero-initialized last layers move
+        with torch.no_grad():
+            for p in m.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+    return m.eval()
+
+
+def test_zero_initialized_ode_keeps_bias_constant():
+    m, imu = _model(), _imu()
+    b0 = np.array([-0.002, 0.02, 0.078, 0.1, -0.05, 0.2])
+    s = torch.as_tensor(imu_inputs(imu))[None]
+    dt = torch.as_tensor(np.diff(imu.t_ns) * 1e-9)[None]
+    b, f = m.bias.rollout(torch.as_tensor(b0)[None], s[:, :-1], dt)
+    assert torch.equal(b[0], torch.as_tensor(b0).expand(len(imu) - 1, 6))
+    assert torch.equal(f, torch.zeros_like(f))
+    traj = LearnedBiasDynamics(m, imu).trajectory(b0)
+    np.testing.assert_array_equal(traj, np.tile(b0, (len(imu), 1)))
+
+
+def test_numpy_step_matches_torch_and_jacobians():
+    m, imu = _model(trained=True), _imu()
+    dyn = LearnedBiasDynamics(m, imu)
+    s = torch.as_tensor(imu_inputs(imu))
+    r = np.random.default_rng(5)
+    for k in (0, 7, 60, 119):
+        b = np.r_[0.05 * r.normal(size=3), 0.2 * r.normal(size=3)]
+        f_np, F_np = dyn.rate(k, b)
+        bt = torch.as_tensor(b)
+        f_t = m.bias(bt, s[k]).detach().numpy()
+        np.testing.assert_allclose(f_np, f_t, rtol=1e-12, atol=1e-18)
+        assert np.abs(f_t).max() > 1e-5  # a non-trivial field
+        J = bias_jacobian(m.bias, bt, s[k]).detach().numpy()
+        np.testing.assert_allclose(F_np, J, rtol=1e-10, atol=1e-16)
+        assert np.abs(J[:3, 3:]).max() == 0 and np.abs(J[3:, :3]).max() == 0  # f_g reads b_g only
+        h = 1e-6
+        fd = np.stack([(dyn.rate(k, b + h * e, jac=False)[0] - dyn.rate(k, b - h * e, jac=False)[0])
+                       / (2 * h) for e in np.eye(6)], 1)
+        np.testing.assert_allclose(F_np, fd, rtol=1e-6, atol=1e-10)
+        b1, F1 = dyn.step(k, b, 0.005)
+        np.testing.assert_allclose(b1, b + 0.005 * f_np, rtol=0, atol=1e-18)
+
+
+def test_numpy_trajectory_matches_torch_rollout():
+    m, imu = _model(trained=True), _imu()
+    b0 = np.array([0.0, 0.02, 0.08, 0.0, 0.1, 0.0])
+    s = torch.as_tensor(imu_inputs(imu))[None]
+    dt = torch.as_tensor(np.diff(imu.t_ns) * 1e-9)[None]
+    with torch.no_grad():
+        b, _ = m.bias.rollout(torch.as_tensor(b0)[None], s[:, :-1], dt)
+    traj = LearnedBiasDynamics(m, imu).trajectory(b0)
+    np.testing.assert_allclose(traj[:-1], b[0].numpy(), rtol=1e-12, atol=1e-15)
+    assert np.abs(traj[-1] - b0).max() > 1e-6
+
+
+def test_uncertainty_untrained_is_fixed_and_causal():
+    imu = _imu()
+    u = torch.as_tensor(np.c_[imu.gyro_radps, imu.accel_mps2])
+    psd = np.exp(_model().noise(u).detach().numpy())
+    np.testing.assert_allclose(psd, fixed_noise_psd(EUROC_NOISE, len(imu)), rtol=1e-12)
+    net = _model(trained=True).noise
+    out = net(u).detach()
+    u2 = u.clone()
+    u2[50:] += torch.randn_like(u2[50:])
+    out2 = net(u2).detach()
+    assert torch.equal(out[:50], out2[:50])
+    assert not torch.allclose(out[50:], out2[50:])
+    # chunked evaluation equals one pass
+    torch.testing.assert_close(net(u, chunk=7).detach(), out)
+
+
+def test_model_dir_round_trip_and_bind(tmp_path):
+    m, imu = _model(trained=True), _imu()
+    save_model(m, tmp_path / "run", {"note": "test"})
+    assert json.loads((tmp_path / "run/config.json").read_text())["meta"]["note"] == "test"
+    m2 = load_model(tmp_path / "run")
+    for (k, a), (_, b) in zip(m.state_dict().items(), m2.state_dict().items()):
+        assert torch.equal(a, b), k
+    bound = bind(imu, tmp_path / "run", bias="learned", noise="learned", noise_params=EUROC_NOISE)
+    b = np.r_[0.0, 0.02, 0.08, 0.0, 0.0, 0.0]
+    np.testing.assert_allclose(bound.step(3, b)[0], LearnedBiasDynamics(m, imu).step(3, b, bound.dt_s[3])[0])
+    assert bound.noise_psd.shape == (len(imu), 6) and np.all(bound.noise_psd > 0)
+    raw = bind(imu, None, bias="raw", noise="fixed", noise_params=EUROC_NOISE)
+    ref = bind_raw(imu, EUROC_NOISE)
+    np.testing.assert_array_equal(raw.noise_psd, ref.noise_psd)
+    np.testing.assert_array_equal(raw.bias_walk_psd, bound.bias_walk_psd)
+    mixed = bind(imu, m, bias="raw", noise="learned", noise_params=EUROC_NOISE)
+    assert np.array_equal(mixed.step(0, b)[0], b)
+    with pytest.raises(ValueError):
+        bind(imu, None, bias="learned", noise="fixed", noise_params=EUROC_NOISE)
+
+
+def test_bad_model_dir_is_data_error(tmp_path):
+    with pytest.raises(DataError, match="config.json missing"):
+        load_model(tmp_path)
+    (tmp_path / "config.json").write_text("{not json")
+    with pytest.raises(DataError, match="line 1"):
+        load_model(tmp_path)
+    save_model(_model(), tmp_path / "ok")
+    cfg = json.loads((tmp_path / "ok/config.json").read_text())
+    cfg["model"]["width"] = 8
+    (tmp_path / "ok/config.json").write_text(json.dumps(cfg))
+    with pytest.raises(DataError, match="do not match"):
+        load_model(tmp_path / "ok")

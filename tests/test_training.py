@@ -1,0 +1,96 @@
+"""Training: window residual bookkeeping, stage losses, exact resume on a slice of real data."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from lbdu_gtsam import so3
+from lbdu_gtsam.io.asl import load_sequence
+from lbdu_gtsam.preintegration import predict, preintegrate
+from lbdu_gtsam.training import losses
+from lbdu_gtsam.training.data import prepare
+from lbdu_gtsam.training.splits import split
+from lbdu_gtsam.training.trainer import PRESETS, make_chunks, train
+
+torch.set_num_threads(1)
+T = torch.float64
+
+
+def _synthetic(L=32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    w = 0.3 * torch.randn(2, L, 3, generator=g, dtype=T)
+    a = torch.randn(2, L, 3, generator=g, dtype=T) + torch.tensor([0, 0, 9.81], dtype=T)
+    dt = torch.full((2, L), 0.005, dtype=T)
+    R0 = torch.as_tensor(so3.exp(np.array([[0.1, 0.2, 0.3], [-1.0, 0.5, 2.0]])), dtype=T)
+    R, v, p = predict(R0, torch.ones(2, 3, dtype=T), torch.zeros(2, 3, dtype=T),
+                      preintegrate(w, a, dt))
+    return w, a, dt, R, v, p
+
+
+def test_window_residuals_zero_on_consistent_data_and_bias_signature():
+    w, a, dt, R, v, p = _synthetic()
+    e_R, e_v, e_p, _ = losses.window_residuals(w, a, dt, R, v, p, 16)
+    assert e_R.shape == (4, 16, 3)
+    for e in (e_R, e_v, e_p):
+        assert e.abs().max() < 1e-12
+    # a gyro offset d integrates to e_R,k ~ d t_k; an accel offset c to e_v ~ R_i^T(R c) t ~ c t
+    d = torch.tensor([1e-4, -2e-4, 3e-4], dtype=T)
+    e_R, _, _, _ = losses.window_residuals(w + d, a, dt, R, v, p, 16)
+    t = 0.005 * torch.arange(1, 17, dtype=T)
+    torch.testing.assert_close(e_R[0], d * t[:, None], rtol=0.05, atol=1e-9)
+    c = torch.tensor([0.01, 0.0, -0.02], dtype=T)
+    _, e_v, e_p, _ = losses.window_residuals(w, a + c, dt, R, v, p, 16)
+    assert torch.allclose(e_v[0, -1], c * 0.08, rtol=0.05, atol=2e-5)
+    assert losses.velocity_position_loss(e_v, e_p).min() > 0
+
+
+def test_nll_gradient_reaches_noise_densities():
+    w, a, dt, R, v, p = _synthetic()
+    log_psd = torch.full((2, 32, 6), -25.0, dtype=T, requires_grad=True)
+    e_R, e_v, e_p, var = losses.window_residuals(w + 1e-3, a + 0.05, dt, R, v, p, 16,
+                                                 torch.exp(log_psd))
+    loss = losses.nll_loss(e_R, e_v, e_p, var).mean()
+    loss.backward()
+    # residuals far above the predicted noise: the loss wants larger densities
+    assert (log_psd.grad.sum((0, 1)) < 0).all()
+
+
+@pytest.fixture(scope="module")
+def tiny(euroc_root):
+    seq = load_sequence(euroc_root / "V1_02_medium")
+    k0 = int(np.searchsorted(seq.imu.t_ns, seq.gt.t_ns[0]))
+    seq = replace(seq, imu=seq.imu.slice(0, k0 + 800))  # GT covers the last 4 s
+    return [prepare(seq)]
+
+
+def test_initial_bias_rule_and_chunks(tiny, euroc_root):
+    q = tiny[0]
+    np.testing.assert_allclose(q.b0[:3], q.u[:200, :3].mean(0))  # first 1 s at 200 Hz
+    assert np.all(q.b0[3:] == 0)
+    ch = make_chunks(tiny, 160, 16, T)
+    # GT covers samples >= 200; the first fully covered 16-window starts at 208, the last
+    # at 800 + 144 (chunks start at 0, 160, .., 800; the one at 0 has none): 47 windows.
+    assert list(ch.k0) == [160, 320, 480, 640, 800] and ch.valid.sum() == 47
+    assert split("euroc", "train") == ["MH_03_medium", "MH_05_difficult", "V1_02_medium", "V2_01_easy"]
+
+
+def test_resume_continues_exactly(tiny, tmp_path):
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    pre = replace(PRESETS["cpu-quick"], width=8, epochs=2, batch=20, noise_epochs=1,
+                  noise_batch=4, noise_hidden=4)
+    kw = dict(stages=["gyro", "accel", "noise"], preset=pre, noise=EUROC_NOISE, dataset="euroc",
+              seed=3, progress=False)
+    straight = train(tiny, tmp_path / "a", **kw)
+    train(tiny, tmp_path / "b", stop_after_epochs=3, **kw)  # interrupted inside stage 2
+    resumed = train(tiny, tmp_path / "b", resume=True, **kw)
+    sa, sb = straight.state_dict(), resumed.state_dict()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    # training changed what each stage owns
+    fresh = train(tiny, tmp_path / "c", **{**kw, "stages": []})
+    for name in ("bias.f_g.out.weight", "bias.f_a.out.weight", "linear.c_g", "noise.d_g.2.weight"):
+        assert not torch.equal(sa[name], fresh.state_dict()[name]), name
+    assert (tmp_path / "a/config.json").is_file() and (tmp_path / "a/state_dict.pt").is_file()

@@ -1,0 +1,86 @@
+"""Training inputs of one sequence: IMU, spline inputs, ground truth at IMU stamps, b0.
+
+Decisions (no bias labels are used; GT bias columns serve evaluation only):
+
+- **Initial bias b0** of a sequence, at its first IMU sample (:func:`initial_bias`):
+  EuRoC starts at rest, so ``b0_g`` = mean gyro of the first ``REST_S`` = 1 s;
+  TUM-VI starts in motion, so ``b0_g = 0``. ``b0_a = 0`` everywhere: the static
+  accel estimate needs the attitude at rest, and EuRoC's ground truth starts
+  1-2.4 s after the IMU, when MH_03/MH_04 already move. b0 is *not* a learned
+  per-sequence parameter: a test sequence has only this rule, so training uses
+  it too and the ODE must learn to carry the bias from there. The bias of every
+  training window then comes from rolling the ODE along the whole sequence.
+- **Velocity** where the ground truth has none (EuRoC MH_03's TUM pose, TUM-VI
+  mocap): central differences of the interpolated GT position over +-``VEL_HALF_S``
+  (25 ms; mocap position noise ~1 mm gives ~0.02 m/s), NaN near gaps.
+- Samples whose GT cannot be interpolated (before the GT starts, in mocap gaps)
+  are NaN; windows touching them are dropped from the losses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lbdu_gtsam import so3
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.imu_model import imu_inputs
+from lbdu_gtsam.types import Sequence, seconds
+
+REST_S = 1.0
+VEL_HALF_S = 0.025
+
+
+@dataclass
+class TrainSeq:
+    """One sequence ready for training; arrays indexed by IMU sample k (N samples)."""
+
+    name: str
+    t_ns: np.ndarray     # (N,) IMU stamps
+    u: np.ndarray        # (N, 6) raw [w~ rad/s, a~ m/s^2]
+    s: np.ndarray        # (N, 12) [u, spline knot slopes]
+    dt: np.ndarray       # (N-1,) s
+    R_WB: np.ndarray     # (N, 3, 3) GT at IMU stamps (NaN where not covered)
+    v_WB: np.ndarray     # (N, 3) m/s
+    p_WB: np.ndarray     # (N, 3) m
+    b0: np.ndarray       # (6,) initial bias at sample 0
+    velocity_from_gt: bool  # False: differentiated positions
+
+
+def initial_bias(seq: Sequence) -> np.ndarray:
+    """b0 (6,) at the first IMU sample, by the rule in the module docstring."""
+    b0 = np.zeros(6)
+    if seq.dataset == "euroc":
+        rest = seconds(seq.imu.t_ns, seq.t0_ns) < REST_S
+        b0[:3] = seq.imu.gyro_radps[rest].mean(0)
+    return b0
+
+
+def gt_at_imu(seq: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """``R_WB`` (N,3,3), ``v_WB``, ``p_WB`` (N,3) at the IMU stamps, NaN where uncovered."""
+    if seq.gt is None:
+        raise DataError(seq.path, "training needs ground truth poses (none found)")
+    t = seq.imu.t_ns
+    g = seq.gt.interpolate(t, strict=False)
+    R = so3.quat_to_matrix(np.nan_to_num(g.q_WB_wxyz, nan=1.0))
+    R[~np.isfinite(g.q_WB_wxyz[:, 0])] = np.nan
+    if g.v_WB is not None:
+        return R, g.v_WB, g.p_WB, True
+    h = int(VEL_HALF_S * 1e9)
+    p_plus = seq.gt.interpolate(t + h, strict=False).p_WB
+    p_minus = seq.gt.interpolate(t - h, strict=False).p_WB
+    return R, (p_plus - p_minus) / (2 * VEL_HALF_S), g.p_WB, False
+
+
+def prepare(seq: Sequence) -> TrainSeq:
+    R, v, p, has_v = gt_at_imu(seq)
+    u = np.c_[seq.imu.gyro_radps, seq.imu.accel_mps2]
+    return TrainSeq(seq.name, seq.imu.t_ns, u, imu_inputs(seq.imu), np.diff(seconds(seq.imu.t_ns, seq.t0_ns)),
+                    R, v, p, initial_bias(seq), has_v)
+
+
+def input_stats(seqs: list[TrainSeq]) -> tuple[list[float], list[float]]:
+    """Mean and std (12,) of ``s`` over the training set (fixed in the model config)."""
+    s = np.concatenate([q.s for q in seqs])
+    return s.mean(0).tolist(), np.maximum(s.std(0), 1e-6).tolist()

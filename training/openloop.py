@@ -1,0 +1,93 @@
+"""Open-loop integration of one sequence from its ground-truth initial state (no vision).
+
+Modes and their initial gyro bias ``b0`` (one rule, :func:`lbdu_gtsam.training.data.initial_bias`,
+so every mode that takes a b0 gets the same one):
+
+- ``raw``: the measurements as they are (b = 0).
+- ``raw-static``: constant ``b0`` (EuRoC: mean gyro of the first 1 s at rest).
+- ``linear``: the model directory's Linear calibration ``A u~ + c`` (no b0).
+- ``learned``: the bias ODE rolled from ``b0`` at the first IMU sample, sample by
+  sample as an estimator does (:class:`lbdu_gtsam.imu_model.LearnedBiasDynamics`).
+
+Integration starts at the first IMU sample the ground truth covers and uses the
+torch preintegration (float64), the same recursion the models were trained with.
+AOE_k = ``|Log(R^_k^T R_k)|`` in degrees at every covered IMU sample.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.imu_model import LearnedBiasDynamics
+from lbdu_gtsam.training.data import gt_at_imu, initial_bias
+from lbdu_gtsam.types import Sequence, seconds
+
+MODES = ("raw", "raw-static", "linear", "learned")
+
+
+def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.ndarray]:
+    """Corrected gyro (N,3) rad/s and accel (N,3) m/s^2 of ``mode``."""
+    import torch
+
+    w, a = seq.imu.gyro_radps, seq.imu.accel_mps2
+    if mode == "raw":
+        return w, a
+    if mode == "raw-static":
+        if seq.dataset != "euroc":
+            raise DataError(seq.path, "raw-static needs a sequence that starts at rest (EuRoC); "
+                            f"this one is {seq.dataset!r}")
+        b0 = initial_bias(seq)
+        return w - b0[:3], a - b0[3:]
+    if model is None:
+        raise DataError(seq.path, f"mode {mode!r} needs --model")
+    if mode == "linear":
+        with torch.no_grad():
+            u = torch.as_tensor(np.c_[w, a], dtype=model.cfg.torch_dtype)
+            c = model.linear(u).double().numpy()
+        return c[:, :3], c[:, 3:]
+    if mode == "learned":
+        b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(seq))
+        return w - b[:, :3], a - b[:, 3:]
+    raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+
+
+def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False) -> dict:
+    """Integrate from the GT state at the first covered sample; errors against GT.
+
+    Returns ``t_s`` (M,) since that sample, ``aoe_deg`` (M,), summary ``mean``/``max``/``rms``
+    (deg), and with ``full`` position/velocity error norms (m, m/s) and their summaries.
+    """
+    import torch
+
+    from lbdu_gtsam import torch_so3
+    from lbdu_gtsam.preintegration import predict, preintegrate
+
+    R_gt, v_gt, p_gt, _ = gt_at_imu(seq)
+    ok = np.isfinite(R_gt).all((1, 2)) & np.isfinite(p_gt).all(1)
+    if not ok.any():
+        raise DataError(seq.path, "ground truth covers no IMU sample")
+    k0 = int(np.argmax(ok))
+    if full and not np.isfinite(v_gt[k0]).all():
+        raise DataError(seq.path, "no ground-truth velocity at the start for --full")
+    dt = np.diff(seconds(seq.imu.t_ns, seq.t0_ns))[k0:]
+    T = torch.float64
+    with torch.no_grad():
+        pre = preintegrate(torch.as_tensor(w[k0:-1], dtype=T), torch.as_tensor(a[k0:-1], dtype=T),
+                           torch.as_tensor(dt, dtype=T))
+        R, v, p = predict(torch.as_tensor(R_gt[k0], dtype=T), torch.as_tensor(v_gt[k0], dtype=T),
+                          torch.as_tensor(p_gt[k0], dtype=T), pre)
+        m = ok[k0:]
+        err = torch_so3.log(torch.as_tensor(R_gt[k0:][m], dtype=T).transpose(-1, -2) @ R[m])
+    aoe = np.degrees(np.linalg.norm(err.numpy(), axis=1))
+    out = {"sequence": seq.name, "t_s": seconds(seq.imu.t_ns[k0:][m], int(seq.imu.t_ns[k0])),
+           "aoe_deg": aoe, "aoe_mean_deg": float(aoe.mean()), "aoe_max_deg": float(aoe.max()),
+           "aoe_rms_deg": float(np.sqrt(np.mean(aoe ** 2)))}
+    if full:
+        mv = m & np.isfinite(v_gt[k0:]).all(1)
+        pe = np.linalg.norm(p.numpy()[m] - p_gt[k0:][m], axis=1)
+        ve = np.linalg.norm(v.numpy()[mv] - v_gt[k0:][mv], axis=1)
+        out.update(pos_err_m=pe, vel_err_mps=ve, pos_mean_m=float(pe.mean()),
+                   pos_max_m=float(pe.max()), vel_mean_mps=float(ve.mean()),
+                   vel_max_mps=float(ve.max()))
+    return out
