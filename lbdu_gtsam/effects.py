@@ -37,7 +37,7 @@ from scipy.interpolate import CubicSpline
 from scipy.signal import savgol_filter
 
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.types import ImuSamples, seconds
+from lbdu_gtsam.types import ImuSamples, median_rate_hz, seconds
 
 
 class Effect(ABC):
@@ -203,7 +203,7 @@ def angular_acceleration(imu: ImuSamples, window_s: float = 0.05) -> np.ndarray:
     The window (about ``window_s``, at least 5 samples) smooths sensor noise; the
     filter is exact for signals that are cubic over a window.
     """
-    dt = float(np.median(np.diff(imu.t_ns))) * 1e-9
+    dt = 1.0 / median_rate_hz(imu.t_ns)
     win = max(5, 2 * int(round(0.5 * window_s / dt)) + 1)
     if len(imu) < win:
         raise DataError("IMU samples", f"{len(imu)} samples; the angular-acceleration "

@@ -7,7 +7,11 @@ Quaternions are Hamilton, stored ``wxyz``. All functions accept a leading batch 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+
+from lbdu_gtsam.errors import DataError
 
 _SMALL = 1e-8
 
@@ -132,3 +136,18 @@ def slerp(q0_wxyz: np.ndarray, q1_wxyz: np.ndarray, alpha: np.ndarray) -> np.nda
     w1 = np.where(close, alpha, np.sin(alpha * theta) / sin_t)
     q = w0 * q0 + w1 * q1
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def normalize_quat(q_wxyz: np.ndarray, where: str | Path, *, lines: np.ndarray | None = None,
+                   field: str | None = None, item: str = "row") -> np.ndarray:
+    """``q / |q|`` for (N,4) quaternions read from ``where``; a zero or NaN one is a
+    :class:`~lbdu_gtsam.errors.DataError` naming ``lines[i]`` (1-based) or ``item i``."""
+    q = np.asarray(q_wxyz, dtype=float)
+    n = np.linalg.norm(q, axis=-1)
+    bad = ~(n > 1e-6)  # also NaN
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        what = "zero quaternion or NaN (expected a unit quaternion w x y z)"
+        raise DataError(where, what if lines is not None else f"{item} {i}: {what}",
+                        line=None if lines is None else int(lines[i]), field=field)
+    return q / n[..., None]

@@ -110,6 +110,29 @@ def test_tum_bad_row(tmp_path: Path) -> None:
         load_groundtruth(p)
 
 
+
+def test_tum_stamps_exact_with_exponent_and_checked(tmp_path: Path) -> None:
+    from lbdu_gtsam.io.tum import read_tum
+
+    p = tmp_path / "exp.txt"
+    # 19 significant digits: a float64 (about 16) would move these by up to ~100 ns.
+    p.write_text("1.403636579763555585e9 0 0 0 0 0 0 1\n"
+                 "1403636579.813555586 0 0 0 0 0 0 1\n14036365798.13555587E-1 0 0 0 0 0 0 1\n")
+    assert read_tum(p).t_ns.tolist() == [1403636579763555585, 1403636579813555586,
+                                         1403636579813555587]
+    assert round(float("1.403636579763555585e9") * 1e9) != 1403636579763555585
+    p.write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 1\n2.0e0 0 0 0 0 0 0 1\n")
+    with pytest.raises(DataError, match=r"exp\.txt, line 3: timestamp 2000000000 repeats the "
+                       r"previous one 2000000000 \(expected strictly increasing"):
+        read_tum(p)
+    p.write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 0\n")
+    with pytest.raises(DataError, match=r"exp\.txt, line 2: zero quaternion"):
+        read_tum(p)
+    for bad in ("nan", "inf", "1e400"):
+        p.write_text(f"{bad} 0 0 0 0 0 0 1\n")
+        with pytest.raises(DataError, match=r"exp\.txt, line 1: expected numbers"):
+            read_tum(p)
+
 def test_missing_imu_csv(tmp_path: Path) -> None:
     seq = _seq(tmp_path, imu_rows=None)
     with pytest.raises(DataError, match=r"mav0/imu0/data\.csv: file not found \(expected the "

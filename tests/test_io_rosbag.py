@@ -155,3 +155,85 @@ def test_topic_choice_point_and_tf_groundtruth(tmp_path: Path) -> None:
     np.testing.assert_array_equal(vicon.p_WB[:, 1], 2.0 * np.arange(10))
     with pytest.raises(DataError, match=r"no topic '/nope' \(candidates for gt:"):
         load_bag(path, imu_topic="/imu0", gt_topic="/nope")
+
+
+def _camera_bag(path: Path, *, gyro_x: float = 0.1, model: str = "plumb_bob",
+                d: tuple[float, ...] = (-0.28, 0.07, 2e-4, 2e-5, 0.0),
+                tf_parent: str = "imu0") -> None:
+    """ROS2 bag: 5 IMU messages (frame imu0; the third with gyro x = ``gyro_x``), one
+    CameraInfo (frame cam0) and the /tf_static transform ``tf_parent`` -> cam0."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+
+    def header(t: int, frame: str) -> object:
+        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
+            sec=t // 10**9, nanosec=t % 10**9), frame_id=frame)
+
+    def vec(x: float, y: float = 0.0, z: float = 0.0) -> object:
+        return T["geometry_msgs/msg/Vector3"](x=x, y=y, z=z)
+
+    q = T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.6, w=0.8)
+    with Writer(path, version=9) as w:
+        imu = w.add_connection("/imu0", "sensor_msgs/msg/Imu", typestore=ts)
+        info = w.add_connection("/cam0/camera_info", "sensor_msgs/msg/CameraInfo", typestore=ts)
+        tf = w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=ts)
+        t0 = 10**18
+        tr = T["geometry_msgs/msg/TransformStamped"](
+            header=header(t0, tf_parent), child_frame_id="cam0",
+            transform=T["geometry_msgs/msg/Transform"](translation=vec(0.1, 0.2, 0.3), rotation=q))
+        msg = T["tf2_msgs/msg/TFMessage"](transforms=[tr])
+        w.write(tf, t0, ts.serialize_cdr(msg, msg.__msgtype__))
+        for k in range(5):
+            t = t0 + k * 5_000_000
+            m = T["sensor_msgs/msg/Imu"](
+                header=header(t, "imu0"), orientation=q, orientation_covariance=np.zeros(9),
+                angular_velocity=vec(gyro_x if k == 2 else 0.1),
+                angular_velocity_covariance=np.zeros(9), linear_acceleration=vec(0.0, 0.0, 9.81),
+                linear_acceleration_covariance=np.zeros(9))
+            w.write(imu, t, ts.serialize_cdr(m, m.__msgtype__))
+        K = np.array([458.654, 0.0, 367.215, 0.0, 457.296, 248.375, 0.0, 0.0, 1.0])
+        roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                     do_rectify=False)
+        for k in range(3):
+            t = t0 + k * 50_000_000
+            ci = T["sensor_msgs/msg/CameraInfo"](
+                header=header(t, "cam0"), height=480, width=752, distortion_model=model,
+                d=np.asarray(d, dtype=np.float64), k=K, r=np.eye(3).ravel(),
+                p=np.c_[K.reshape(3, 3), np.zeros(3)].ravel(), binning_x=0, binning_y=0, roi=roi)
+            w.write(info, t, ts.serialize_cdr(ci, ci.__msgtype__))
+
+
+def test_camera_calibration_from_bag(tmp_path: Path) -> None:
+    _camera_bag(tmp_path / "ok")
+    seq = load_bag(tmp_path / "ok")
+    assert seq.gt is None  # /tf_static is calibration, never taken as ground truth
+    c = seq.calib
+    assert c.distortion_model == "radtan"
+    np.testing.assert_array_equal(c.distortion, [-0.28, 0.07, 2e-4, 2e-5])
+    np.testing.assert_array_equal(c.intrinsics, [458.654, 457.296, 367.215, 248.375])
+    # T_BC from the quaternion (w 0.8, z 0.6): a rotation about z by 2 atan2(0.6, 0.8).
+    a = 2 * np.arctan2(0.6, 0.8)
+    np.testing.assert_allclose(c.T_BC, [[np.cos(a), -np.sin(a), 0, 0.1],
+                                        [np.sin(a), np.cos(a), 0, 0.2], [0, 0, 1, 0.3],
+                                        [0, 0, 0, 1]], atol=1e-12)
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"gyro_x": float("nan")}, r"field '/imu0': message 2: NaN or inf in angular_velocity"),
+    ({"gyro_x": float("inf")}, r"field '/imu0': message 2: NaN or inf"),
+    ({"model": "rational_polynomial", "d": (0.1,) * 8},
+     r"field '/cam0/camera_info.distortion_model': distortion model 'rational_polynomial' "
+     r"not supported"),
+    ({"d": (-0.28, 0.07, 2e-4, 2e-5, 0.01)},
+     r"field '/cam0/camera_info.distortion_model': plumb_bob k3 = 0.01; only k3 = 0"),
+    ({"model": "equidistant", "d": (0.1, 0.2)}, r"equidistant with 2 coefficients; expected 4"),
+    ({"tf_parent": "base_link"}, r"field '/tf_static': camera frame 'cam0' is given relative "
+     r"to 'base_link'; expected the IMU frame 'imu0'"),
+])
+def test_bad_bag_imu_and_camera(tmp_path: Path, kw: dict, match: str) -> None:
+    _camera_bag(tmp_path / "bad", **kw)
+    with pytest.raises(DataError, match=match):
+        load_bag(tmp_path / "bad")

@@ -7,18 +7,10 @@ import gtsam
 import numpy as np
 import pytest
 
+from lbdu_gtsam.sim.presets import EUROC_CAM0 as EUROC
+from lbdu_gtsam.sim.presets import TUMVI_CAM0 as TUMVI
 from lbdu_gtsam.types import CameraCalib
 from lbdu_gtsam.vision import camera
-
-# The datasets' published cam0 calibrations (EuRoC sensor.yaml, TUM-VI kalibr chain).
-EUROC = CameraCalib(np.array([458.654, 457.296, 367.215, 248.375]), "radtan",
-                    np.array([-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]),
-                    (752, 480), np.eye(4))
-TUMVI = CameraCalib(np.array([190.97847715128717, 190.9733070521226, 254.93170605935475,
-                              256.8974428996504]), "equidistant",
-                    np.array([0.0034823894022493434, 0.0007150348452162257,
-                              -0.0020532361418706202, 0.00020293673591811182]),
-                    (512, 512), np.eye(4))
 
 
 def _pixel_grid(calib: CameraCalib, step: int = 8) -> np.ndarray:

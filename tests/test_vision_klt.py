@@ -60,3 +60,25 @@ def test_image_shift_ramp_is_seen_by_the_tracker(v101):
     still = np.median(_matched_steps(plain, 10, f1), axis=0)
     assert moved[0] - still[0] == pytest.approx(expected, abs=0.2)
     assert abs(moved[1] - still[1]) < 0.2
+
+
+def _checkerboard(w: int = 160, h: int = 120, cell: int = 20) -> np.ndarray:
+    """8-bit checkerboard, offset so inner corners also lie 4 px from the top and left edges."""
+    v, u = np.mgrid[0:h, 0:w]
+    return ((((u + cell - 4) // cell + (v + cell - 4) // cell) % 2) * 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("border_px", [0.0, 8.0])
+def test_detection_respects_the_border_including_zero(border_px):
+    from lbdu_gtsam.sim.presets import EUROC_CAM0
+    from lbdu_gtsam.vision.klt import KltConfig
+
+    image = _checkerboard()
+    cfg = KltConfig(max_features=100, min_distance_px=5.0, border_px=border_px)
+    ids, uv = KltTracker(EUROC_CAM0, cfg).track(image, 0)
+    h, w = image.shape
+    assert len(ids) > 20  # a 0 px border once masked out the whole image
+    edge = np.minimum.reduce([uv[:, 0], uv[:, 1], w - 1 - uv[:, 0], h - 1 - uv[:, 1]])
+    assert edge.min() >= border_px
+    if border_px == 0.0:
+        assert edge.min() < 8.0  # the corners 4 px in are found

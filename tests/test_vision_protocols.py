@@ -6,16 +6,13 @@ import numpy as np
 import pytest
 
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.types import CameraCalib
+from lbdu_gtsam.sim.presets import EUROC_CAM0 as EUROC
 from lbdu_gtsam.vision import camera
 from lbdu_gtsam.vision.protocols import (PAPER_RAMP, ShiftRamp, apply_distortion, apply_outage,
                                          apply_protocols, parse_distortion, parse_outage,
                                          pixel_shift_px, shift_image)
 from lbdu_gtsam.vision.tracks import FeatureTracks
 
-EUROC = CameraCalib(np.array([458.654, 457.296, 367.215, 248.375]), "radtan",
-                    np.array([-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]),
-                    (752, 480), np.eye(4))
 T0 = 1_403_636_579_758_555_392
 
 

@@ -49,6 +49,10 @@ def _csv(tmp_path, rows):
     (["100,x,1,2,0.1,0.2,"], "line 2: expected an integer track"),
     (["100,1,1,2,0.1,nan,"], "field 'xy_norm': expected finite"),
     (["100,1,1,2,0.1,0.2,1", "110,1,1,2,0.1,0.2,"], "outlier flags given for some rows"),
+    # The flag is exactly 0 or 1: no other integer passes as true.
+    (["100,1,1,2,0.1,0.2,2"], "line 2: .*outlier flag 0/1 or empty"),
+    (["100,1,1,2,0.1,0.2,-1"], "line 2: .*outlier flag 0/1 or empty"),
+    (["100,1,1,2,0.1,0.2,01"], "line 2: .*outlier flag 0/1 or empty"),
 ])
 def test_bad_csv(tmp_path, rows, match):
     with pytest.raises(DataError, match=match):

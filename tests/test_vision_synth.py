@@ -11,24 +11,15 @@ import numpy as np
 import pytest
 
 from lbdu_gtsam import so3
+from lbdu_gtsam.sim.presets import EUROC_CAM0, TUMVI_CAM0
 from lbdu_gtsam.types import EUROC_NOISE, CameraCalib, GroundTruth, ImuSamples, Sequence
 from lbdu_gtsam.vision import camera
 from lbdu_gtsam.vision.synth import SynthConfig, simulate, simulate_tracks
 
 T0 = 1_403_715_273_262_142_976
-# EuRoC cam0 (sensor.yaml) and TUM-VI cam0 (kalibr chain, T_BC = inv(T_cam_imu)).
-T_BC_EUROC = np.array([[0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
-                       [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
-                       [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
-                       [0.0, 0.0, 0.0, 1.0]])
-EUROC = CameraCalib(np.array([458.654, 457.296, 367.215, 248.375]), "radtan",
-                    np.array([-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]),
-                    (752, 480), T_BC_EUROC, 20.0)
-TUMVI = CameraCalib(np.array([190.97847715128717, 190.9733070521226, 254.93170605935475,
-                              256.8974428996504]), "equidistant",
-                    np.array([0.0034823894022493434, 0.0007150348452162257,
-                              -0.0020532361418706202, 0.00020293673591811182]),
-                    (512, 512), T_BC_EUROC, 20.0)
+EUROC = EUROC_CAM0
+# TUM-VI's equidistant intrinsics, mounted as EuRoC's camera (the circle scenes face its way).
+TUMVI = dataclasses.replace(TUMVI_CAM0, T_BC=EUROC_CAM0.T_BC)
 EXACT = SynthConfig(pixel_sigma_px=0.0, outlier_fraction=0.0)
 
 

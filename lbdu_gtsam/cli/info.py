@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.types import Sequence
+from lbdu_gtsam.types import Sequence, median_rate_hz
 
 GT_NOTE = "ground truth: "
 
@@ -36,7 +36,8 @@ def add_source_args(p: argparse.ArgumentParser) -> None:
 
 
 def _rate_hz(t_ns: np.ndarray) -> float | None:
-    return 1e9 / float(np.median(np.diff(t_ns))) if len(t_ns) > 1 else None
+    """:func:`median_rate_hz`, None (JSON null) below 2 stamps."""
+    return median_rate_hz(t_ns) if len(t_ns) > 1 else None
 
 
 def summarize(seq: Sequence) -> dict[str, Any]:
@@ -46,7 +47,7 @@ def summarize(seq: Sequence) -> dict[str, Any]:
     out: dict[str, Any] = {
         "name": seq.name, "path": str(seq.path), "dataset": seq.dataset,
         "duration_s": seq.duration_s,
-        "imu": {"samples": len(seq.imu), "rate_hz": seq.imu.rate_hz,
+        "imu": {"samples": len(seq.imu), "rate_hz": _rate_hz(seq.imu.t_ns),
                 "max_dt_s": float(imu_dt[k]) * 1e-9,
                 "max_dt_at_s": float(seq.imu.t_ns[k] - seq.t0_ns) * 1e-9},
         "gt": None, "camera": None, "calib": None,

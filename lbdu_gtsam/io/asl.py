@@ -29,12 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
+from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.io import calib as calib_io
-from lbdu_gtsam.io.csv_table import check_increasing, read_numeric_csv
+from lbdu_gtsam.io.csv_table import read_numeric_csv
 from lbdu_gtsam.io.tum import read_tum
 from lbdu_gtsam.types import (EUROC_NOISE, TUMVI_NOISE, CameraCalib, GroundTruth, ImuNoise,
-                              ImuSamples, Sequence)
+                              ImuSamples, Sequence, check_increasing, median_rate_hz)
 
 IMU_COLUMNS = "t[ns], w_x, w_y, w_z [rad/s], a_x, a_y, a_z [m/s^2]"
 GT_CSV_COLUMNS = "t[ns], p xyz [m], q wxyz, v xyz [m/s], b_w xyz [rad/s], b_a xyz [m/s^2]"
@@ -107,21 +108,19 @@ def _read_cam_data_csv(path: Path) -> tuple[np.ndarray, list[str]]:
     if not t_ns:
         raise DataError(path, "no rows (expected t[ns], filename)")
     t = np.asarray(t_ns, dtype=np.int64)
-    check_increasing(path, t, np.asarray(lines))
+    check_increasing(path, t, lines=np.asarray(lines))
     return t, names
 
 
 def _normalized_quat(q: np.ndarray, path: Path, lines: np.ndarray,
                      notes: list[str] | None) -> np.ndarray:
-    n = np.linalg.norm(q, axis=1)
-    if np.any(n < 1e-6):
-        raise DataError(path, "zero quaternion (expected a unit quaternion w x y z)",
-                        line=int(lines[np.argmax(n < 1e-6)]))
-    off = np.abs(n - 1.0) > _QUAT_NORM_TOL
-    if off.any() and notes is not None:
-        notes.append(f"{path.name}: {int(off.sum())} quaternions off unit norm by "
-                     f"> {_QUAT_NORM_TOL} (max {np.max(np.abs(n - 1)):.2e}); normalized")
-    return q / n[:, None]
+    """Unit quaternions; rows off unit norm by more than the tolerance are noted."""
+    q_unit = so3.normalize_quat(q, path, lines=lines)
+    off = np.abs(np.linalg.norm(q, axis=1) - 1.0)
+    if np.any(off > _QUAT_NORM_TOL) and notes is not None:
+        notes.append(f"{path.name}: {int((off > _QUAT_NORM_TOL).sum())} quaternions off unit "
+                     f"norm by > {_QUAT_NORM_TOL} (max {off.max():.2e}); normalized")
+    return q_unit
 
 
 def _read_asl_gt_csv(path: Path, notes: list[str] | None = None) -> GroundTruth:
@@ -306,8 +305,7 @@ def load_sequence(path: str | Path, *, gt: str = "auto", dataset: str | None = N
         notes.append("no ground truth found")
 
     cam_t, image_paths = _load_camera(mav0, notes)
-    cam_rate = (1e9 / float(np.median(np.diff(cam_t)))
-                if cam_t is not None and len(cam_t) > 1 else None)
+    cam_rate = median_rate_hz(cam_t) if cam_t is not None and len(cam_t) > 1 else None
     ds = dataset or detect_dataset(seq_dir)
     cam, yaml_noise = _load_calib(seq_dir, mav0, cam_rate, notes)
     noise = _choose_noise(ds, yaml_noise, notes)

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from lbdu_gtsam import se3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.types import CameraCalib, ImuNoise
 
@@ -86,15 +87,6 @@ def _matrix4(value: Any, path: Path, field: str) -> np.ndarray:
     return T
 
 
-def inverse_se3(T: np.ndarray) -> np.ndarray:
-    """Inverse of a 4x4 rigid transform."""
-    R, p = T[:3, :3], T[:3, 3]
-    Ti = np.eye(4)
-    Ti[:3, :3] = R.T
-    Ti[:3, 3] = -R.T @ p
-    return Ti
-
-
 def _camera(doc: dict, path: Path, T_BC: np.ndarray, dist_key: str,
             rate_hz: float | None) -> CameraCalib:
     model = _get(doc, "camera_model", path, "'pinhole'")
@@ -122,7 +114,7 @@ def read_asl_camera_yaml(path: str | Path, T_BI: np.ndarray | None = None) -> Ca
     path = Path(path)
     doc = read_yaml(path)
     T_BS = _matrix4(_get(doc, "T_BS", path, "the camera pose in the body frame"), path, "T_BS")
-    T_IC = T_BS if T_BI is None else inverse_se3(T_BI) @ T_BS
+    T_IC = T_BS if T_BI is None else se3.inverse(T_BI) @ T_BS
     rate = doc.get("rate_hz")
     rate = float(_floats(rate, 1, path, "rate_hz", "a rate in Hz")) if rate is not None else None
     return _camera(doc, path, T_IC, "distortion_coefficients", rate)
@@ -155,7 +147,7 @@ def read_kalibr_camchain(path: str | Path, cam: str = "cam0") -> CameraCalib:
     if not isinstance(c, dict):
         raise DataError(path, "expected a mapping", field=cam)
     if "T_cam_imu" in c:
-        T_BC = inverse_se3(_matrix4(c["T_cam_imu"], path, f"{cam}.T_cam_imu"))
+        T_BC = se3.inverse(_matrix4(c["T_cam_imu"], path, f"{cam}.T_cam_imu"))
     elif "T_imu_cam" in c:
         T_BC = _matrix4(c["T_imu_cam"], path, f"{cam}.T_imu_cam")
     else:

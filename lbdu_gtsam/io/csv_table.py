@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.types import check_increasing
 
 
 @dataclass(frozen=True)
@@ -108,7 +109,7 @@ def read_numeric_csv(path: str | Path, ncols: int | tuple[int, ...], *, expected
         raise DataError(path, f"column {j + 2} is {cell!r}; expected a finite number ({expected})",
                         line=lines[i])
     if increasing:
-        check_increasing(path, t_ns, lines_a)
+        check_increasing(path, t_ns, lines=lines_a)
     return NumericTable(t_ns, values, lines_a, header)
 
 
@@ -137,14 +138,3 @@ def _raise_first_bad_row(path: Path, rows: list[str], lines: list[int], ncols: t
                                 line=lineno) from None
     raise DataError(path, f"cannot parse as rows of {_ncols_text(ncols)} numbers ({expected})")
 
-
-def check_increasing(path: str | Path, t_ns: np.ndarray, lines: np.ndarray) -> None:
-    """Raise naming the first line whose stamp repeats or goes back in time."""
-    dt = np.diff(t_ns)
-    bad = np.nonzero(dt <= 0)[0]
-    if len(bad):
-        i = int(bad[0]) + 1
-        kind = "repeats" if dt[i - 1] == 0 else "goes backwards from"
-        raise DataError(path, f"timestamp {int(t_ns[i])} {kind} the previous one "
-                        f"{int(t_ns[i - 1])} (expected strictly increasing stamps)",
-                        line=int(lines[i]))

@@ -39,9 +39,10 @@ from typing import Any
 
 import numpy as np
 
-from lbdu_gtsam import so3
+from lbdu_gtsam import se3, so3
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.types import EUROC_NOISE, CameraCalib, GroundTruth, ImuNoise, ImuSamples, Sequence
+from lbdu_gtsam.types import (EUROC_NOISE, CameraCalib, GroundTruth, ImuNoise, ImuSamples, Sequence,
+                              check_increasing)
 
 IMU_TYPES = ("sensor_msgs/msg/Imu",)
 IMAGE_TYPES = ("sensor_msgs/msg/Image",)
@@ -105,9 +106,9 @@ def _pick(reader: Any, types: tuple[str, ...], role: str, topic: str | None,
           path: Path, required: bool) -> Any | None:
     """The one connection for ``role``: by ``topic``, else by type and then by name."""
     cands = [c for c in reader.connections if c.msgtype in types]
-    if role == "gt":  # odometry is only ground truth when named so
-        cands = [c for c in cands if c.msgtype != "nav_msgs/msg/Odometry"
-                 or _GT_NAME.search(c.topic)]
+    if role == "gt":  # odometry is only ground truth when named so; /tf_static is calibration
+        cands = [c for c in cands if c.topic != "/tf_static" and (
+            c.msgtype != "nav_msgs/msg/Odometry" or _GT_NAME.search(c.topic))]
     listing = ", ".join(f"{c.topic} ({c.msgtype})" for c in cands) or "none"
     if topic is not None:
         named = [c for c in reader.connections if c.topic == topic]
@@ -141,27 +142,30 @@ def _messages(reader: Any, conn: Any) -> Iterator[Any]:
         yield reader.deserialize(raw, c.msgtype)
 
 
-def _read_imu(reader: Any, conn: Any, path: Path) -> ImuSamples:
-    t, w, a = [], [], []
+def _read_imu(reader: Any, conn: Any, path: Path) -> tuple[ImuSamples, str]:
+    """The IMU samples and the IMU frame (the first message's ``header.frame_id``)."""
+    t, w, a, frame = [], [], [], ""
     for m in _messages(reader, conn):
+        frame = frame or m.header.frame_id
         t.append(_stamp_ns(m.header.stamp))
         w.append((m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z))
         a.append((m.linear_acceleration.x, m.linear_acceleration.y, m.linear_acceleration.z))
     t_ns = np.asarray(t, dtype=np.int64)
     _check_stamps(t_ns, path, conn.topic)
-    return ImuSamples(t_ns, np.asarray(w, dtype=np.float64).reshape(-1, 3),
-                      np.asarray(a, dtype=np.float64).reshape(-1, 3))
+    gyro = np.asarray(w, dtype=np.float64).reshape(-1, 3)
+    accel = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+    bad = ~(np.isfinite(gyro).all(axis=1) & np.isfinite(accel).all(axis=1))
+    if bad.any():
+        raise DataError(path, f"message {int(np.argmax(bad))}: NaN or inf in angular_velocity or "
+                        "linear_acceleration (expected finite numbers)", field=conn.topic)
+    return ImuSamples(t_ns, gyro, accel), frame
 
 
 def _check_stamps(t_ns: np.ndarray, path: Path, topic: str) -> None:
+    """At least 2 messages, header stamps strictly increasing."""
     if len(t_ns) < 2:
         raise DataError(path, f"{len(t_ns)} message(s); expected at least 2", field=topic)
-    dt = np.diff(t_ns)
-    if np.any(dt <= 0):
-        i = int(np.argmax(dt <= 0)) + 1
-        raise DataError(path, f"header stamp of message {i} ({int(t_ns[i])} ns) does not "
-                        f"increase after {int(t_ns[i - 1])} ns (expected strictly increasing)",
-                        field=topic)
+    check_increasing(path, t_ns, field=topic, item="message")
 
 
 def _pose_of(m: Any, msgtype: str) -> tuple[int, np.ndarray, np.ndarray, np.ndarray | None]:
@@ -199,11 +203,7 @@ def _read_gt(reader: Any, conn: Any, path: Path, notes: list[str]) -> GroundTrut
         notes.append(f"ground truth {conn.topic}: position only ({conn.msgtype}); "
                      "orientation is NaN")
     else:
-        n = np.linalg.norm(q, axis=1)
-        if np.any(~(n > 1e-6)):
-            raise DataError(path, f"zero or NaN quaternion in message {int(np.argmax(~(n > 1e-6)))}"
-                            " (expected unit quaternions)", field=conn.topic)
-        q = q / n[:, None]
+        q = so3.normalize_quat(q, path, field=conn.topic, item="message")
     v = None
     if rows[0][3] is not None:
         # ROS gives the odometry twist in the child (body) frame: v_W = R_WB v_B.
@@ -239,11 +239,12 @@ def iter_images(path: str | Path, *, image_topic: str | None = None
 
 
 def _read_camera(reader: Any, path: Path, image_topic: str | None, image_dir: Path | None,
-                 notes: list[str]) -> tuple[np.ndarray | None, list[Path] | None,
-                                            CameraCalib | None]:
+                 imu_frame: str, notes: list[str]) -> tuple[np.ndarray | None, list[Path] | None,
+                                                            CameraCalib | None]:
     img_conn = _pick(reader, IMAGE_TYPES, "image", image_topic, path, required=False)
     info_conn = next((c for c in reader.connections if c.msgtype in CAMINFO_TYPES), None)
-    calib = _read_calib(reader, info_conn, notes) if info_conn is not None else None
+    calib = (_read_calib(reader, info_conn, path, imu_frame, notes) if info_conn is not None
+             else None)
     if img_conn is None:
         if info_conn is None:
             return None, None, calib
@@ -279,28 +280,57 @@ def _field(m: Any, name: str) -> Any:
     return getattr(m, name) if hasattr(m, name) else getattr(m, name.upper())
 
 
-def _read_calib(reader: Any, info_conn: Any, notes: list[str]) -> CameraCalib | None:
+def _read_calib(reader: Any, info_conn: Any, path: Path, imu_frame: str,
+                notes: list[str]) -> CameraCalib | None:
+    """Intrinsics from the first CameraInfo, ``T_BC`` from the ``/tf_static`` transform
+    ``imu_frame`` -> camera frame; None (with a note) when either is absent."""
     m = next(_messages(reader, info_conn))
     K = np.asarray(_field(m, "k"), dtype=np.float64)
     if not np.any(K):
         return None
+    cam_frame = m.header.frame_id
     T_BC = None
     for c in reader.connections:
         if c.msgtype == "tf2_msgs/msg/TFMessage" and c.topic == "/tf_static":
             for tf_msg in _messages(reader, c):
                 for tf in tf_msg.transforms:
-                    if tf.child_frame_id == m.header.frame_id:
-                        tr, q = tf.transform.translation, tf.transform.rotation
-                        T_BC = np.eye(4)
-                        T_BC[:3, :3] = so3.quat_to_matrix(np.array([q.w, q.x, q.y, q.z]))
-                        T_BC[:3, 3] = [tr.x, tr.y, tr.z]
+                    if tf.child_frame_id != cam_frame:
+                        continue
+                    if tf.header.frame_id != imu_frame:
+                        raise DataError(path, f"camera frame {cam_frame!r} is given relative to "
+                                        f"{tf.header.frame_id!r}; expected the IMU frame "
+                                        f"{imu_frame!r} (T_BC, body = IMU)", field="/tf_static")
+                    tr, q = tf.transform.translation, tf.transform.rotation
+                    R = so3.quat_to_matrix(so3.normalize_quat(
+                        np.array([[q.w, q.x, q.y, q.z]]), path, field="/tf_static")[0])
+                    T_BC = se3.make_T(R, [tr.x, tr.y, tr.z])
     if T_BC is None:
         notes.append(f"{info_conn.topic}: intrinsics but no /tf_static camera pose; calib=None")
         return None
-    model = "equidistant" if m.distortion_model == "equidistant" else "radtan"
-    D = np.asarray(_field(m, "d"), dtype=np.float64)[:4]
+    model, D = _distortion(m, path, info_conn.topic)
     return CameraCalib(np.array([K[0], K[4], K[2], K[5]]), model, D, (int(m.width), int(m.height)),
                        T_BC)
+
+
+def _distortion(m: Any, path: Path, topic: str) -> tuple[str, np.ndarray]:
+    """ROS ``plumb_bob`` ([k1, k2, p1, p2, k3], k3 = 0) -> radtan, ``equidistant`` ([k1..k4])."""
+    D = np.asarray(_field(m, "d"), dtype=np.float64)
+    field = f"{topic}.distortion_model"
+    if m.distortion_model == "equidistant":
+        if len(D) != 4:
+            raise DataError(path, f"equidistant with {len(D)} coefficients; expected 4",
+                            field=field)
+        return "equidistant", D
+    if m.distortion_model == "plumb_bob":
+        if len(D) not in (4, 5):
+            raise DataError(path, f"plumb_bob with {len(D)} coefficients; expected 5 "
+                            "(k1, k2, p1, p2, k3)", field=field)
+        if len(D) == 5 and D[4] != 0.0:
+            raise DataError(path, f"plumb_bob k3 = {float(D[4])!r}; only k3 = 0 is supported "
+                            "(radial-tangential with k1, k2, p1, p2)", field=field)
+        return "radtan", D[:4]
+    raise DataError(path, f"distortion model {m.distortion_model!r} not supported (expected "
+                    "'plumb_bob' with k3 = 0, or 'equidistant')", field=field)
 
 
 def load_bag(path: str | Path, *, imu_topic: str | None = None, image_topic: str | None = None,
@@ -316,7 +346,7 @@ def load_bag(path: str | Path, *, imu_topic: str | None = None, image_topic: str
     notes: list[str] = []
     with _open(path) as reader:
         imu_conn = _pick(reader, IMU_TYPES, "imu", imu_topic, path, required=True)
-        imu = _read_imu(reader, imu_conn, path)
+        imu, imu_frame = _read_imu(reader, imu_conn, path)
         gt_conn = _pick(reader, GT_TYPES, "gt", gt_topic, path, required=False)
         gt = _read_gt(reader, gt_conn, path, notes) if gt_conn is not None else None
         if gt_conn is None:
@@ -324,7 +354,8 @@ def load_bag(path: str | Path, *, imu_topic: str | None = None, image_topic: str
             notes.append("no ground truth" + (f" (odometry {', '.join(odom)} not taken as ground "
                                               "truth; pass gt_topic= to use it)" if odom else ""))
         cam_t, image_paths, calib = _read_camera(
-            reader, path, image_topic, Path(image_dir) if image_dir is not None else None, notes)
+            reader, path, image_topic, Path(image_dir) if image_dir is not None else None,
+            imu_frame, notes)
     notes.insert(0, f"imu: {imu_conn.topic}")
     if gt_conn is not None:
         notes.insert(1, f"ground truth: {gt_conn.topic} ({gt_conn.msgtype})")

@@ -12,12 +12,16 @@ with ``Q`` rounding to the sensor's LSB (EuRoC's ADIS16448: 0.04 deg/s and
 
 ``w``/``f`` are the true angular rate (rad/s) and specific force (m/s^2),
 ``b_on`` the turn-on bias (drawn per run), ``tau`` a relaxation time (s), ``A``
-(3,4) the sensor's fixed gains and ``xi_k ~ N(0, I)``. The rates in ``u`` are
-central differences of the sampled signals (``numpy.gradient``), so the law is
-computable exactly from the data a learner sees. It is the explicit-Euler form
-the learned bias ODE integrates at the IMU rate: rotation and thrust excess pull
-the bias away from its turn-on value (vibration and heating under load), and it
-relaxes back when the vehicle is calm.
+(3,4) the sensor's fixed gains and ``xi_k ~ N(0, I)``.
+
+The bias is driven by the *true* motion, as a physical law would be: ``u`` comes
+from the noise-free signals, its rates are central (non-causal) differences
+(``numpy.gradient``). A learner sees only the measured signal (bias, noise and
+quantization included), so it can approximate the law but not recompute it
+exactly. The recursion is the explicit-Euler form the learned bias ODE
+integrates at the IMU rate: rotation and thrust excess pull the bias away from
+its turn-on value (vibration and heating under load), and it relaxes back when
+the vehicle is calm.
 """
 
 from __future__ import annotations
@@ -49,7 +53,8 @@ class BiasDynamics:
 
 
 def motion_inputs(gyro_B: np.ndarray, force_B: np.ndarray, dt_s: float) -> np.ndarray:
-    """``u_k`` (N,4) of the bias law from the true signals sampled every ``dt_s`` s."""
+    """``u_k`` (N,4) of the bias law from the true signals sampled every ``dt_s`` s
+    (rates by central differences, one-sided at the ends)."""
     w = np.linalg.norm(gyro_B, axis=-1)
     f = np.linalg.norm(force_B, axis=-1)
     return np.stack([w, f - GRAVITY_MPS2, np.gradient(w, dt_s), np.gradient(f, dt_s)], -1)
@@ -69,8 +74,7 @@ def bias_trajectory(dyn: BiasDynamics, u: np.ndarray, dt_s: float, b_on_g: np.nd
     random-walk term. Returns ``(b_g (N,3) rad/s, b_a (N,3) m/s^2)``.
     """
     n = len(u)
-    sig = np.zeros(6) if walk is None else np.sqrt(dt_s) * np.array(
-        [walk.gyro_walk] * 3 + [walk.accel_walk] * 3)
+    sig = np.zeros(6) if walk is None else np.sqrt(walk.walk_psd() * dt_s)
     # Per-step input of the linear recursion d_{k+1} = (1 - dt/tau) d_k + e_k, d = b - b_on.
     e = np.zeros((n, 6))
     e[1:] = (dt_s * np.c_[u[:-1] @ dyn.A_g.T, u[:-1] @ dyn.A_a.T]
@@ -84,9 +88,8 @@ def bias_trajectory(dyn: BiasDynamics, u: np.ndarray, dt_s: float, b_on_g: np.nd
 def white_noise(n: int, noise: ImuNoise, dt_s: float,
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Discrete white noise ``(gyro (n,3) rad/s, accel (n,3) m/s^2)``, std density/sqrt(dt)."""
-    xi = rng.standard_normal((n, 6))
-    return (xi[:, :3] * noise.gyro_noise / np.sqrt(dt_s),
-            xi[:, 3:] * noise.accel_noise / np.sqrt(dt_s))
+    n_k = rng.standard_normal((n, 6)) * np.sqrt(noise.white_psd() / dt_s)
+    return n_k[:, :3], n_k[:, 3:]
 
 
 def quantize(x: np.ndarray, step: float | None) -> np.ndarray:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lbdu_gtsam.io.calib import inverse_se3
+from lbdu_gtsam import se3
 from lbdu_gtsam.sim.imu_errors import BiasDynamics
 from lbdu_gtsam.sim.trajectory import RoomSpec
 from lbdu_gtsam.types import EUROC_NOISE, TUMVI_NOISE, CameraCalib, ImuNoise
@@ -55,6 +55,17 @@ _TUMVI_T_CI = np.array([
     [-0.02989013031643309, -0.998969345370175, 0.03415885127385616, -0.0681999605066297],
     [0.0, 0.0, 0.0, 1.0]])
 
+# The datasets' published cam0 calibrations (EuRoC sensor.yaml; TUM-VI Kalibr chain,
+# T_BC = inv(T_cam_imu)); tests use them as realistic cameras too.
+EUROC_CAM0 = CameraCalib(np.array([458.654, 457.296, 367.215, 248.375]), "radtan",
+                         np.array([-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]),
+                         (752, 480), _EUROC_T_BC, 20.0)
+TUMVI_CAM0 = CameraCalib(np.array([190.97847715128717, 190.9733070521226, 254.93170605935475,
+                                   256.8974428996504]), "equidistant",
+                         np.array([0.0034823894022493434, 0.0007150348452162257,
+                                   -0.0020532361418706202, 0.00020293673591811182]),
+                         (512, 512), se3.inverse(_TUMVI_T_CI), 20.0)
+
 EUROC_LIKE = Preset(
     name="euroc-like",
     room=RoomSpec(lo=(-3.5, -3.5, 0.4), hi=(3.5, 3.5, 3.2), attitude="multirotor", knot_s=0.5,
@@ -72,9 +83,7 @@ EUROC_LIKE = Preset(
                       [-8.0e-4, -1.5e-3, -4.0e-3, 8.0e-3],
                       [6.0e-4, 2.5e-3, 3.0e-3, -1.2e-2]]),
         turn_on_g=(2e-3, 2e-2), turn_on_a=(1e-2, 1e-1)),
-    camera=CameraCalib(np.array([458.654, 457.296, 367.215, 248.375]), "radtan",
-                       np.array([-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]),
-                       (752, 480), _EUROC_T_BC, 20.0),
+    camera=EUROC_CAM0,
     gyro_lsb_radps=np.deg2rad(0.04),  # ADIS16448: 0.04 deg/s per LSB
     accel_lsb_mps2=0.00817221,  # the grid of EuRoC's accel values (0.833 mg)
     imu_comment="simulated ADIS16448-like IMU",
@@ -96,11 +105,7 @@ TUMVI_LIKE = Preset(
                       [7.0e-4, -2.0e-3, -3.0e-3, 1.0e-2],
                       [5.0e-4, 1.0e-3, 5.0e-3, 6.0e-3]]),
         turn_on_g=(1e-3, 1.5e-2), turn_on_a=(1e-2, 1.0e-1)),
-    camera=CameraCalib(np.array([190.97847715128717, 190.9733070521226, 254.93170605935475,
-                                 256.8974428996504]), "equidistant",
-                       np.array([0.0034823894022493434, 0.0007150348452162257,
-                                 -0.0020532361418706202, 0.00020293673591811182]),
-                       (512, 512), inverse_se3(_TUMVI_T_CI), 20.0),
+    camera=TUMVI_CAM0,
     gyro_lsb_radps=None,
     accel_lsb_mps2=None,
     imu_comment="simulated BMI160-like IMU",

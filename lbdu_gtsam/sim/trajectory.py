@@ -44,8 +44,12 @@ class RoomSpec:
     point step (min, max) m for (hover, moderate, aggressive) segments;
     ``yaw_step_rad``: per-knot yaw step (max) for the same three;
     ``phase_weights``: probability of each segment kind; ``phase_knots``:
-    (min, max) knots per segment; ``tilt_rad``: per-knot roll/pitch step (max)
-    of the handheld rotation-vector spline, and its bound.
+    (min, max) knots per segment; ``rest_s``: the still start, s;
+    ``tilt_step_rad``: per-knot roll/pitch step (max) of the handheld
+    rotation-vector spline, scaled by ``kind / 2`` (0 hover, 0.5 moderate,
+    1 aggressive): a hover adds no tilt, it holds the tilt it began with;
+    ``tilt_max_rad``: the bound of each tilt component. Both are unused by the
+    multirotor model (thrust sets the tilt).
     """
 
     lo: tuple[float, float, float]

@@ -12,15 +12,14 @@ come through as they are, for the estimator's gating to handle.
 from __future__ import annotations
 
 import csv
-from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lbdu_gtsam import so3
+from lbdu_gtsam import se3, so3
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.types import CameraCalib
+from lbdu_gtsam.types import CameraCalib, decimal_seconds_to_ns
 from lbdu_gtsam.vision import camera
 from lbdu_gtsam.vision.tracks import FeatureTracks
 
@@ -96,8 +95,8 @@ def _parse(path: Path) -> tuple[dict[str, Any], dict[int, tuple[int, list, list]
                     f = int(row[col["frame_idx"]])
                     lm = int(row[col["landmark_id"]])
                     xy = (float(row[col["u_norm"]]), float(row[col["v_norm"]]))
-                    t = _decimal_ns(row[col["t_abs"]])
-                except (ValueError, InvalidOperation):
+                    t = decimal_seconds_to_ns(row[col["t_abs"]])
+                except ValueError:
                     raise DataError(path, "expected integer frame_idx and landmark_id, numeric "
                                     "t_abs, u_norm, v_norm", line=line) from None
                 if not np.all(np.isfinite(xy)):
@@ -115,11 +114,6 @@ def _parse(path: Path) -> tuple[dict[str, Any], dict[int, tuple[int, list, list]
                 raise DataError(path, f"unknown row_type {kind!r} (expected meta, imu, "
                                 "vision_feature)", line=line, field="row_type")
     return meta, frames
-
-
-def _decimal_ns(text: str) -> int:
-    """Decimal seconds -> integer ns, exactly as written (no float rounding)."""
-    return int((Decimal(text) * 1_000_000_000).to_integral_value())
 
 
 def _meta_value(text: str) -> Any:
@@ -154,10 +148,7 @@ def _extrinsics(path: Path, meta: dict) -> np.ndarray:
     n = np.linalg.norm(q)
     if abs(n - 1.0) > 1e-3:
         raise DataError(path, f"T_ci quaternion has norm {n:.6f}, expected 1", field="T_ci_qw")
-    T = np.eye(4)
-    T[:3, :3] = so3.quat_to_matrix(q / n)
-    T[:3, 3] = t
-    return T
+    return se3.make_T(so3.quat_to_matrix(q / n), t)
 
 
 def _meta_pinhole(path: Path, meta: dict) -> CameraCalib:

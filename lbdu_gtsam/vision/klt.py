@@ -143,7 +143,8 @@ class KltTracker:
         cfg = self.cfg
         mask = np.zeros_like(image)
         b = int(np.ceil(cfg.border_px))
-        mask[b:-b, b:-b] = 255
+        h, w = mask.shape
+        mask[b:h - b, b:w - b] = 255  # not [b:-b]: empty for b = 0
         for u, v in self._pts:
             cv2.circle(mask, (int(round(u)), int(round(v))), int(cfg.min_distance_px), 0, -1)
         need = cfg.max_features - len(self._pts)

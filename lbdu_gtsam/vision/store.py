@@ -109,7 +109,9 @@ def _load_csv(path: Path) -> FeatureTracks:
             try:
                 obs_track.append(int(row[1]))
                 values.append([float(v) for v in row[2:6]])
-                flags.append(None if row[6] == "" else bool(int(row[6])))
+                if row[6] not in ("", "0", "1"):
+                    raise ValueError(row[6])
+                flags.append(None if row[6] == "" else row[6] == "1")
             except ValueError:
                 raise DataError(path, "expected an integer track, four numbers and an "
                                 "outlier flag 0/1 or empty", line=line) from None

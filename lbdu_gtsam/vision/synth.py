@@ -20,9 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lbdu_gtsam import so3
+from lbdu_gtsam import se3, so3
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.types import CameraCalib, GroundTruth, Sequence
+from lbdu_gtsam.types import CameraCalib, GroundTruth, Sequence, median_rate_hz
 from lbdu_gtsam.vision import camera
 from lbdu_gtsam.vision.tracks import FeatureTracks
 
@@ -106,7 +106,7 @@ def simulate(seq: Sequence, *, seed: int, config: SynthConfig | None = None) -> 
     after_gap[1:] = np.diff(np.nonzero(valid)[0]) > 1
 
     points_W = box_landmarks(T_WC[:, :3, 3], cfg, rng)
-    rate_hz = 1e9 / float(np.median(np.diff(t_ns))) if len(t_ns) > 1 else 20.0
+    rate_hz = median_rate_hz(t_ns) if len(t_ns) > 1 else 20.0
     tracker = _Tracker(calib, cfg, rng, rate_hz)
     rows = [tracker.step(k, T_WC[k], points_W, reset=bool(after_gap[k]))
             for k in range(len(t_ns))]
@@ -130,13 +130,13 @@ def simulate(seq: Sequence, *, seed: int, config: SynthConfig | None = None) -> 
 
 def camera_poses(gt: GroundTruth, calib: CameraCalib, t_ns: np.ndarray) -> np.ndarray:
     """``T_WC = T_WB(t) T_BC`` (N,4,4) at ``t_ns``; NaN where the ground truth has no pose."""
-    g = gt.interpolate(t_ns, strict=False)
-    T_WB = np.full((len(t_ns), 4, 4), np.nan)
+    # Queries in any order, repeats allowed: interpolate once per distinct stamp.
+    t_u, inv = np.unique(np.asarray(t_ns, dtype=np.int64), return_inverse=True)
+    g = gt.interpolate(t_u, strict=False)
+    T_WB = np.full((len(t_u), 4, 4), np.nan)
     ok = np.isfinite(g.q_WB_wxyz).all(axis=1)
-    T_WB[ok, :3, :3] = so3.quat_to_matrix(g.q_WB_wxyz[ok])
-    T_WB[ok, :3, 3] = g.p_WB[ok]
-    T_WB[ok, 3] = [0.0, 0.0, 0.0, 1.0]
-    return T_WB @ calib.T_BC
+    T_WB[ok] = se3.make_T(so3.quat_to_matrix(g.q_WB_wxyz[ok]), g.p_WB[ok])
+    return (T_WB @ calib.T_BC)[inv.ravel()]
 
 
 def box_landmarks(p_W: np.ndarray, cfg: SynthConfig, rng: np.random.Generator) -> np.ndarray:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.types import check_increasing
 
 
 @dataclass
@@ -96,9 +97,7 @@ class FeatureTracks:
         for name in ("frame_t_ns", "obs_frame", "obs_track"):
             if not np.issubdtype(np.asarray(getattr(self, name)).dtype, np.integer):
                 fail(name, f"expected integers, got {np.asarray(getattr(self, name)).dtype}")
-        if self.num_frames > 1 and np.any(np.diff(self.frame_t_ns) <= 0):
-            i = int(np.argmax(np.diff(self.frame_t_ns) <= 0)) + 1
-            fail("frame_t_ns", f"expected strictly increasing stamps, frame {i} is not")
+        check_increasing(where, self.frame_t_ns, field="frame_t_ns", item="frame")
         if self.num_obs:
             if self.obs_frame.min() < 0 or self.obs_frame.max() >= self.num_frames:
                 fail("obs_frame", f"expected indices in [0, {self.num_frames})")
