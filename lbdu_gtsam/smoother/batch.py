@@ -1,0 +1,138 @@
+"""Offline batch refinement: the whole run in one graph, Levenberg-Marquardt.
+
+The same keyframes and IMU factors as the fixed-lag smoother
+(:mod:`lbdu_gtsam.smoother.graph`) with priors on the first keyframe; vision is
+one smart factor per *whole* track (no window cuts it). Initial values
+(``batch_init``): ``"smoother"`` (default) runs the fixed-lag smoother first and
+starts from its smoothed trajectory; ``"imu"`` dead-reckons from the initial state.
+The IMU factors are preintegrated about the initial bias estimates; the learned
+factors re-roll their ODE when LM moves a bias far enough
+(:mod:`lbdu_gtsam.factors.interval`), the native ones use GTSAM's first-order
+bias correction.
+"""
+
+from __future__ import annotations
+
+import time
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from lbdu_gtsam import so3
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
+from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
+from lbdu_gtsam.smoother.fixed_lag import FixedLagVio, camera_for
+from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, keyframe_schedule,
+                                       nav_from_state, prior_factors, resolve_imu_factor)
+
+BATCH_INITS = ("smoother", "imu")
+
+
+def _initial_states(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t: np.ndarray
+                    ) -> tuple[list[gtsam.NavState], list[gtsam.imuBias.ConstantBias], dict]:
+    """Initial nav states and biases at every keyframe, and what made them."""
+    init = problem.options.get("batch_init", "smoother")
+    if init not in BATCH_INITS:
+        raise DataError("options", f"batch_init must be one of {BATCH_INITS}, got {init!r}",
+                        field="batch_init")
+    x0 = problem.x0
+    nav = [nav_from_state(x0.R_WB, x0.p_WB, x0.v_WB)]
+    bias = [to_gtsam_bias(x0.b)]
+    extra: dict = {"batch_init": init}
+    if init == "smoother":
+        fl = FixedLagVio(problem)
+        extra["fixed_lag"] = fl.run()
+        done, navs, biases = fl.smoothed_states()
+        by_kf = dict(zip(done, zip(navs, biases)))
+    for n in range(1, len(kf_t)):
+        if init == "smoother" and n in by_kf:
+            nav.append(by_kf[n][0])
+            bias.append(by_kf[n][1])
+            continue
+        link = ImuLink(problem.model, mode, opts, int(kf_t[n - 1]), int(kf_t[n]), n,
+                       from_gtsam_bias(bias[-1]))
+        nv, b = link.predict(nav[-1], bias[-1])
+        nav.append(nv)
+        bias.append(b)
+    return nav, bias, extra
+
+
+def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t: np.ndarray,
+                frame_kf: np.ndarray, nav: list, bias: list
+                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
+    """The whole-run graph, its initial values and the number of smart factors."""
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for f in prior_factors(0, nav[0], bias[0], opts):
+        graph.add(f)
+    for n in range(len(kf_t)):
+        values.insert(X(n), nav[n].pose())
+        values.insert(V(n), nav[n].velocity())
+        values.insert(B(n), bias[n])
+        if n:
+            for f in ImuLink(problem.model, mode, opts, int(kf_t[n - 1]), int(kf_t[n]), n,
+                             from_gtsam_bias(bias[n - 1])).factors:
+                graph.add(f)
+    tracks, n_smart = problem.tracks, 0
+    if tracks is None or not tracks.num_obs:
+        return graph, values, n_smart
+    cam = camera_for(problem, opts)
+    kf_of_obs = frame_kf[tracks.obs_frame]
+    keep = kf_of_obs >= 0
+    order = np.lexsort((kf_of_obs[keep], tracks.obs_track[keep]))
+    tid = tracks.obs_track[keep][order]
+    kf = kf_of_obs[keep][order]
+    xy = tracks.xy_norm[keep][order]
+    starts = np.r_[0, np.nonzero(np.diff(tid))[0] + 1, len(tid)]
+    for a, b in zip(starts[:-1], starts[1:]):
+        if b - a >= opts.min_track_obs:
+            graph.add(cam.smart(list(zip(kf[a:b].tolist(), xy[a:b]))))
+            n_smart += 1
+    return graph, values, n_smart
+
+
+def run_batch(problem: EstimationProblem) -> EstimatorResult:
+    """``--estimator batch``: the LM optimum of the whole run at every keyframe.
+
+    ``trajectories``: ``fixed_lag`` (filtered) and ``fixed_lag_smoothed`` when
+    initialized from the smoother. ``diagnostics``: LM errors and iterations.
+    No ``cov_diag`` (whole-run marginals are not cheap).
+    """
+    t_start = time.perf_counter()
+    opts = GraphOptions.from_options(problem.options)
+    mode = resolve_imu_factor(opts, problem.model)
+    seq, tracks = problem.seq, problem.tracks
+    frames = tracks.frame_t_ns if tracks is not None else seq.cam_t_ns
+    t_end = min(int(seq.imu.t_ns[-1]), int(problem.options.get("end_ns", seq.imu.t_ns[-1])))
+    kf_t, frame_kf = keyframe_schedule(frames, problem.x0.t_ns, t_end, opts)
+    nav, bias, extra = _initial_states(problem, opts, mode, kf_t)
+    t_init = time.perf_counter() - t_start
+
+    graph, values, n_smart = build_graph(problem, opts, mode, kf_t, frame_kf, nav, bias)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(int(problem.options.get("batch_iterations", 50)))
+    t_opt = time.perf_counter()
+    lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    est = lm.optimize()
+    t_opt = time.perf_counter() - t_opt
+
+    K = len(kf_t)
+    R = np.stack([est.atPose3(X(n)).rotation().matrix() for n in range(K)])
+    p = np.stack([est.atPose3(X(n)).translation() for n in range(K)])
+    v = np.stack([est.atVector(V(n)) for n in range(K)])
+    b = np.stack([from_gtsam_bias(est.atConstantBias(B(n))) for n in range(K)])
+    trajectories, diag = {}, {"imu_factor": mode, "keyframes": K, "smart_factors": n_smart,
+                              "batch_init": extra["batch_init"],
+                              "initial_error": graph.error(values), "final_error": lm.error(),
+                              "iterations": lm.iterations()}
+    fl = extra.get("fixed_lag")
+    if fl is not None:
+        trajectories["fixed_lag"] = (fl.t_ns, fl.p_WB, fl.q_WB_wxyz)
+        trajectories["fixed_lag_smoothed"] = fl.trajectories["smoothed"]
+        diag["fixed_lag_resets"] = fl.diagnostics["resets"]
+    total = time.perf_counter() - t_start
+    return EstimatorResult(kf_t, p, so3.quat_from_matrix(R), v, b, trajectories=trajectories,
+                           timing_s={"total": total, "initial_values": t_init,
+                                     "optimize": t_opt},
+                           diagnostics=diag)

@@ -1,0 +1,84 @@
+"""``lbdu bench smoother``: real-time factor of the fixed-lag smoother, Python vs
+native IMU factors, in one run.
+
+On one full EuRoC sequence (default V1_02, or ``--data``) with semi-synthetic
+tracks, the smoother runs on the same problem and window with each IMU factor:
+``combined`` (GTSAM's native ``CombinedImuFactor``, the reference), ``native``
+(``ImuFactor`` + ``BetweenFactorConstantBias``), ``learned`` (the project's Python
+``LearnedImuFactor`` + ``NeuralBiasFactor`` on the random-walk model, i.e. the
+same math as ``native``) and, with ``--model``, the learned bias ODE and noise.
+Real-time factor = sequence span / smoother time; ratio = time / combined's time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+DEFAULT_SEQUENCE = "V1_02_medium"
+
+
+def _sequence(args: argparse.Namespace) -> Path:
+    from lbdu_gtsam.errors import DataError
+    root = args.data or os.environ.get("LBDU_DATA")
+    if not root:
+        raise DataError("--data", "give a EuRoC sequence folder (or set LBDU_DATA)")
+    root = Path(root)
+    for cand in (root / "euroc" / DEFAULT_SEQUENCE, root / DEFAULT_SEQUENCE):
+        if cand.is_dir():
+            return cand
+    return root
+
+
+def measure(seq_dir: Path, model_dir: Path | None) -> dict:
+    """Smoother seconds, real-time factor and APE per IMU-factor variant."""
+    from lbdu_gtsam.estimator import EstimationProblem
+    from lbdu_gtsam.eval.metrics import evaluate
+    from lbdu_gtsam.imu_model import bind
+    from lbdu_gtsam.initial_state import from_ground_truth
+    from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.smoother.fixed_lag import run_smoother
+    from lbdu_gtsam.types import GroundTruth
+    from lbdu_gtsam.vision.synth import simulate_tracks
+
+    seq = load_sequence(seq_dir)
+    tracks = simulate_tracks(seq, seed=0)
+    variants = [("combined", "raw", "fixed"), ("native", "raw", "fixed"),
+                ("learned", "raw", "fixed")]
+    if model_dir is not None:
+        variants.append(("learned", "learned", "learned"))
+    rows = {}
+    for imu_factor, bias, noise in variants:
+        model = bind(seq.imu, model_dir, bias=bias, noise=noise, noise_params=seq.noise)
+        x0 = from_ground_truth(seq, model)
+        t0 = time.perf_counter()
+        res = run_smoother(EstimationProblem(seq, model, tracks, x0, {"imu_factor": imu_factor}))
+        secs = time.perf_counter() - t0
+        span = float(res.t_ns[-1] - x0.t_ns) * 1e-9
+        traj = GroundTruth(res.t_ns, res.p_WB, res.q_WB_wxyz)
+        ape = evaluate(traj, seq.gt).to_dict()["ape_m"]
+        rows[f"{imu_factor} ({bias}/{noise})"] = {
+            "seconds": secs, "span_s": span, "realtime_factor": span / secs,
+            "keyframes": len(res.t_ns), "resets": res.diagnostics["resets"], "ape_m": ape}
+    ref = rows["combined (raw/fixed)"]["seconds"]
+    for r in rows.values():
+        r["ratio_to_combined"] = r["seconds"] / ref
+    return {"sequence": seq.name, "model": str(model_dir) if model_dir else None, "rows": rows}
+
+
+def bench(args: argparse.Namespace) -> int:
+    out = measure(_sequence(args), Path(args.model) if args.model else None)
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"fixed-lag smoother on {out['sequence']} (semi-synthetic tracks, seed 0); "
+          "targets: >= 5x real time, <= 1.5x combined")
+    print(f"{'IMU factor':<28}{'seconds':>9}{'x real time':>13}{'/ combined':>12}"
+          f"{'APE m':>8}{'resets':>8}")
+    for name, r in out["rows"].items():
+        print(f"{name:<28}{r['seconds']:>9.1f}{r['realtime_factor']:>13.2f}"
+              f"{r['ratio_to_combined']:>12.2f}{r['ape_m']:>8.3f}{r['resets']:>8d}")
+    return 0

@@ -1,0 +1,203 @@
+"""Graph pieces shared by the fixed-lag smoother, the batch refinement and the bench.
+
+Variables per keyframe ``n``: ``X(n)`` Pose3 ``T_WB``, ``V(n)`` ``v_WB`` m/s,
+``B(n)`` ``imuBias.ConstantBias`` (GTSAM order ``[b_a, b_g]``).
+
+IMU factors (``imu_factor``):
+- ``"learned"``: :func:`learned_imu_factor` + :func:`neural_bias_factor` (Python).
+- ``"native"``: GTSAM's ``ImuFactor`` + ``BetweenFactorConstantBias`` with the same
+  per-sample noise; only for a random-walk bias model, where it is the learned pair
+  exactly (``tests/test_factors_equivalence.py``) at native speed.
+- ``"combined"``: ``CombinedImuFactor`` (random walk, the conventional baseline).
+- ``"auto"``: ``"native"`` for a random-walk model, else ``"learned"``.
+
+Vision: one ``SmartProjectionPoseFactorCal3DS2`` per track segment
+(:mod:`lbdu_gtsam.smoother.vision`) on undistorted normalized coordinates
+``xy_norm`` with an identity calibration (fx = fy = 1, no distortion), so radtan
+(EuRoC) and equidistant (TUM-VI) cameras share one path; the pixel noise and the
+outlier threshold (stated in px) are divided by the camera's fx.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.factors.interval import DEFAULT_REROLL, ImuInterval
+from lbdu_gtsam.factors.learned_imu import learned_imu_factor
+from lbdu_gtsam.factors.neural_bias import neural_bias_factor
+from lbdu_gtsam.factors.preintegration import (combined_params, imu_params, imu_segments,
+                                               preintegrate, to_gtsam_bias, to_gtsam_order)
+from lbdu_gtsam.imu_model import BoundImuModel, RandomWalkBias
+
+IMU_FACTORS = ("auto", "learned", "native", "combined")
+
+
+@dataclass
+class GraphOptions:
+    """Settings shared by the smoother and the batch (``problem.options`` keys).
+
+    Window: keyframes at every ``keyframe_every``-th camera frame (4: 5 Hz at
+    EuRoC's 20 Hz) and ``lag_s`` = 3 s. A track's smart factor holds only its
+    in-window observations and is marginalized with its oldest keyframe, so what
+    leaves the window is kept as a marginal, as in the MSCKF. Vision-aided
+    marginal priors are only as good as the triangulation they were linearized
+    at; the MSCKF's 0.5 s window (10 clones at 20 Hz) gives the smoother too
+    little parallax per segment: on a simulated run (``tests/test_smoother_fixed_lag.py``
+    setting) 0.5 s at every frame diverged by metres where 1 s at every 2nd frame
+    stays at cm and 3 s at every 4th at mm. Kimera-VIO uses 6 s.
+    """
+
+    lag_s: float = 3.0
+    keyframe_every: int = 4            # every k-th camera frame is a keyframe
+    max_keyframe_gap_s: float = 0.25   # IMU-only keyframes fill longer camera gaps
+    imu_factor: str = "auto"
+    relinearize_threshold: float = 0.01
+    extra_iterations: int = 0          # extra iSAM2 updates per keyframe
+    reroll_gyro_radps: float = DEFAULT_REROLL[0]
+    reroll_accel_mps2: float = DEFAULT_REROLL[1]
+    sigma_px: float = 1.0              # feature noise (the runner's --sigma-px)
+    outlier_px: float = 10.0           # smart factor dynamic outlier rejection
+    landmark_distance_m: float = 20.0
+    min_track_obs: int = 3
+    covariance: bool = True            # marginal variances of each new keyframe
+    # The default HESSIAN linearization is rank-deficient (a Schur complement) and
+    # iSAM2's QR factorization cannot take it ("Indeterminant linear system" at
+    # the first marginalization); the SVD form is a JacobianFactor of full rank.
+    smart_linearization: str = "JACOBIAN_SVD"
+    prior_rot_rad: float = 1e-3
+    prior_pos_m: float = 1e-3
+    prior_vel_mps: float = 0.05
+    prior_gyro_bias_radps: float = 5e-3
+    prior_accel_bias_mps2: float = 0.1
+
+    @classmethod
+    def from_options(cls, options: dict) -> "GraphOptions":
+        known = {k: v for k, v in options.items() if k in cls.__dataclass_fields__}
+        opts = cls(**known)
+        if opts.imu_factor not in IMU_FACTORS:
+            raise DataError("options", f"imu_factor must be one of {IMU_FACTORS}, "
+                            f"got {opts.imu_factor!r}", field="imu_factor")
+        return opts
+
+
+def resolve_imu_factor(opts: GraphOptions, model: BoundImuModel) -> str:
+    random_walk = isinstance(model.bias, RandomWalkBias)
+    if opts.imu_factor == "auto":
+        return "native" if random_walk else "learned"
+    if opts.imu_factor in ("native", "combined") and not random_walk:
+        raise DataError("options", f"imu_factor={opts.imu_factor!r} assumes a random-walk bias; "
+                        "this model has bias dynamics (use 'learned' or 'auto')",
+                        field="imu_factor")
+    return opts.imu_factor
+
+
+def keyframe_schedule(frame_t_ns: np.ndarray | None, t0_ns: int, t_end_ns: int,
+                      opts: GraphOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Keyframe stamps (K,) int64 from ``t0_ns`` (the initial state) to ``t_end_ns``,
+    and for each camera frame its keyframe index or -1.
+
+    Every ``keyframe_every``-th frame after ``t0_ns`` is a keyframe; a gap longer than
+    ``max_keyframe_gap_s`` (an outage, or no camera at all) gets evenly spaced
+    IMU-only keyframes so the window keeps moving and IMU factors stay short.
+    """
+    frames = np.asarray(frame_t_ns if frame_t_ns is not None else [], dtype=np.int64)
+    in_span = np.nonzero((frames > t0_ns) & (frames <= t_end_ns))[0][::opts.keyframe_every]
+    anchors = np.r_[np.int64(t0_ns), frames[in_span]]
+    if anchors[-1] < t_end_ns:
+        anchors = np.r_[anchors, np.int64(t_end_ns)]
+    gap_ns = int(opts.max_keyframe_gap_s * 1e9)
+    out = [anchors[0]]
+    for a, b in zip(anchors[:-1], anchors[1:]):
+        n = int(np.ceil((b - a) / gap_ns))
+        out.extend(a + (b - a) * np.arange(1, n) // n)
+        out.append(b)
+    kf_t = np.asarray(out, dtype=np.int64)
+    frame_kf = np.full(len(frames), -1, dtype=np.int64)
+    frame_kf[in_span] = np.searchsorted(kf_t, frames[in_span])
+    return kf_t, frame_kf
+
+
+class ImuLink:
+    """The IMU factors between keyframes ``n-1`` and ``n`` in one of the modes above."""
+
+    def __init__(self, model: BoundImuModel, mode: str, opts: GraphOptions,
+                 t_i_ns: int, t_j_ns: int, n: int, b_i_ga: np.ndarray) -> None:
+        i, j = n - 1, n
+        self.mode = mode
+        if mode == "learned":
+            self.interval = ImuInterval(model, t_i_ns, t_j_ns, b_i_ga, reroll_threshold=(
+                opts.reroll_gyro_radps, opts.reroll_accel_mps2))
+            self.factors = [learned_imu_factor(self.interval, X(i), V(i), X(j), V(j), B(i)),
+                            neural_bias_factor(self.interval, B(i), B(j))]
+            return
+        seg = imu_segments(model.imu.t_ns, t_i_ns, t_j_ns)
+        psd = model.noise_psd[seg.k]
+        if mode == "native":
+            self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga, params=imu_params())
+            walk = gtsam.noiseModel.Diagonal.Variances(
+                to_gtsam_order(model.bias_walk_psd) * seg.duration_s)
+            self.factors = [gtsam.ImuFactor(X(i), V(i), X(j), V(j), B(i), self.pim),
+                            gtsam.BetweenFactorConstantBias(B(i), B(j),
+                                                            gtsam.imuBias.ConstantBias(), walk)]
+        else:
+            self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga,
+                                    params=combined_params(model.bias_walk_psd))
+            self.factors = [gtsam.CombinedImuFactor(X(i), V(i), X(j), V(j), B(i), B(j), self.pim)]
+
+    def predict(self, nav_i: gtsam.NavState, b_i: gtsam.imuBias.ConstantBias
+                ) -> tuple[gtsam.NavState, gtsam.imuBias.ConstantBias]:
+        """Dead-reckoned state and bias at ``t_j`` from the estimate at ``t_i``."""
+        if self.mode == "learned":
+            iv, b = self.interval, b_i.vector()
+            bj = iv.predict_bias(b)
+            return (iv.pim.predict(nav_i, iv.virtual_bias(b)),
+                    gtsam.imuBias.ConstantBias(bj[:3], bj[3:]))
+        return self.pim.predict(nav_i, b_i), b_i
+
+
+def prior_factors(n: int, nav: gtsam.NavState, b: gtsam.imuBias.ConstantBias,
+                  opts: GraphOptions, scale: float = 1.0) -> list:
+    """Priors on keyframe ``n``'s pose, velocity and bias (sigmas times ``scale``)."""
+    pose = gtsam.noiseModel.Diagonal.Sigmas(scale * np.r_[np.full(3, opts.prior_rot_rad),
+                                                          np.full(3, opts.prior_pos_m)])
+    vel = gtsam.noiseModel.Isotropic.Sigma(3, scale * opts.prior_vel_mps)
+    bias = gtsam.noiseModel.Diagonal.Sigmas(scale * np.r_[np.full(3, opts.prior_accel_bias_mps2),
+                                                          np.full(3, opts.prior_gyro_bias_radps)])
+    return [gtsam.PriorFactorPose3(X(n), nav.pose(), pose),
+            gtsam.PriorFactorVector(V(n), nav.velocity(), vel),
+            gtsam.PriorFactorConstantBias(B(n), b, bias)]
+
+
+class NormalizedCamera:
+    """Smart factors on normalized coordinates for one camera (``T_BC``: the camera's
+    pose in the body frame, ``p_B = T_BC p_C``)."""
+
+    def __init__(self, fx: float, T_BC: np.ndarray, opts: GraphOptions) -> None:
+        self.K = gtsam.Cal3DS2(1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.noise = gtsam.noiseModel.Isotropic.Sigma(2, opts.sigma_px / fx)
+        self.body_P_sensor = gtsam.Pose3(np.asarray(T_BC, dtype=float))
+        self.params = gtsam.SmartProjectionParams()
+        self.params.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
+        self.params.setLinearizationMode(getattr(gtsam.LinearizationMode, opts.smart_linearization))
+        # Kimera's rank tolerance of 1 px, in the normalized units of this K.
+        self.params.setRankTolerance(1.0 / fx)
+        self.params.setLandmarkDistanceThreshold(opts.landmark_distance_m)
+        self.params.setDynamicOutlierRejectionThreshold(opts.outlier_px / fx)
+
+    def smart(self, obs: list[tuple[int, np.ndarray]]) -> gtsam.SmartProjectionPoseFactorCal3DS2:
+        """A smart factor on ``X(kf)`` for the observations ``[(kf, xy_norm (2,))]``."""
+        f = gtsam.SmartProjectionPoseFactorCal3DS2(self.noise, self.K, self.body_P_sensor,
+                                                   self.params)
+        for kf, xy in obs:
+            f.add(np.asarray(xy, dtype=float), X(kf))
+        return f
+
+
+def nav_from_state(R_WB: np.ndarray, p_WB: np.ndarray, v_WB: np.ndarray) -> gtsam.NavState:
+    return gtsam.NavState(gtsam.Rot3(np.asarray(R_WB, dtype=float)),
+                          np.asarray(p_WB, dtype=float), np.asarray(v_WB, dtype=float))
