@@ -136,6 +136,13 @@ def associate(est: GroundTruth, gt: GroundTruth, *, method: str = "nearest",
     """
     if method not in ASSOCIATIONS:
         raise ValueError(f"association must be one of {ASSOCIATIONS}, got {method!r}")
+    finite = np.all(np.isfinite(est.p_WB), axis=1) & np.all(np.isfinite(est.q_WB_wxyz), axis=1)
+    if not np.all(finite):
+        # A diverged estimate has no meaningful error; say where it broke, not an SVD failure.
+        bad = int(est.t_ns[np.argmin(finite)])
+        raise DataError("estimate", f"non-finite pose at t={bad} ns "
+                        f"({int((~finite).sum())} of {len(est)} poses): the estimator diverged",
+                        field="p_WB/q_WB")
     if method == "interp":
         gt_at = gt.interpolate(est.t_ns, strict=False)
         ok = np.nonzero(np.all(np.isfinite(gt_at.p_WB), axis=1))[0]

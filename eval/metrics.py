@@ -154,7 +154,7 @@ class Evaluation:
             return float(x) if np.isfinite(x) else None  # JSON has no NaN
 
         return {
-            "ape_m": self.absolute.ape_m, "aoe_deg": self.absolute.aoe_deg,
+            "ape_m": nan_none(self.absolute.ape_m), "aoe_deg": nan_none(self.absolute.aoe_deg),
             "rpe_m": nan_none(self.relative.rpe_m), "roe_deg": nan_none(self.relative.roe_deg),
             "delta_m": self.relative.delta_m, "n_segments": self.relative.n,
             "n_associated": self.n_associated, "path_length_m": self.path_length_m,

@@ -238,3 +238,14 @@ def test_drift_boxplot_writes_an_image(tmp_path):
     assert img.shape[0] > 100 and img.shape[1] > 100
     with pytest.raises(ValueError, match="other lengths"):
         plot_drift_boxplot({"a": res, "b": res[:2]}, tmp_path / "x.png")
+
+
+def test_non_finite_estimate_is_a_clear_error_not_an_svd_failure() -> None:
+    t = np.arange(20, dtype=np.int64) * 50_000_000
+    p = np.c_[np.linspace(0, 5, 20), np.sin(np.linspace(0, 3, 20)), np.zeros(20)]
+    q = np.tile([1.0, 0, 0, 0], (20, 1))
+    gt = GroundTruth(t, p, q)
+    p_bad = p.copy()
+    p_bad[7] = np.nan
+    with pytest.raises(DataError, match=r"non-finite pose at t=350000000 ns \(1 of 20"):
+        evaluate(GroundTruth(t, p_bad, q), gt)

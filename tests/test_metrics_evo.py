@@ -9,19 +9,18 @@ ours (see :mod:`lbdu_gtsam.eval.metrics`); the mean is compared, as the paper us
 
 from __future__ import annotations
 
+import evo.core.metrics as evo_metrics  # a hard dependency of the tests: no skip
 import numpy as np
 import pytest
+from evo.core import sync
+from evo.core.sync_method import SyncMethod
+from evo.core.trajectory import PoseTrajectory3D
+from evo.core.units import Unit
 
-evo_metrics = pytest.importorskip("evo.core.metrics")
-from evo.core import sync  # noqa: E402
-from evo.core.sync_method import SyncMethod  # noqa: E402
-from evo.core.trajectory import PoseTrajectory3D  # noqa: E402
-from evo.core.units import Unit  # noqa: E402
-
-from lbdu_gtsam import so3  # noqa: E402
-from lbdu_gtsam.eval.metrics import aligned_pair, evaluate, relative_errors  # noqa: E402
-from lbdu_gtsam.io.asl import load_groundtruth  # noqa: E402
-from lbdu_gtsam.types import GroundTruth  # noqa: E402
+from lbdu_gtsam import so3
+from lbdu_gtsam.eval.metrics import aligned_pair, evaluate, relative_errors
+from lbdu_gtsam.io.asl import load_groundtruth
+from lbdu_gtsam.types import GroundTruth
 
 PR = evo_metrics.PoseRelation
 RMSE = evo_metrics.StatisticsType.rmse
