@@ -9,9 +9,11 @@ and reported, never silently dropped.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -75,6 +77,24 @@ def run_cells(fn: CellFn, cells: list[Cell], out_dir: Path, context: dict, *,
     return SweepResult(results, failed, skipped)
 
 
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextmanager
+def _single_threaded_env():
+    """Set the thread-count variables to 1 for child processes started inside the block."""
+    old = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update({k: "1" for k in THREAD_VARS})
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _dispatch(fn, jobs, context, executor, workers, ray_address):
     if not jobs:
         return
@@ -84,7 +104,12 @@ def _dispatch(fn, jobs, context, executor, workers, ray_address):
             for c, d in jobs:
                 yield _run_guarded(fn, c, d, context)
             return
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+        # Fresh (spawned) workers with one BLAS/OpenMP thread each, as Ray runs its tasks:
+        # no oversubscription, and the same floating-point reductions on both executors
+        # (a multi-threaded BLAS sums in another order, which changes the last digits).
+        with _single_threaded_env(), ProcessPoolExecutor(
+                max_workers=min(workers, len(jobs)),
+                mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(_run_guarded, fn, c, d, context) for c, d in jobs]
             for f in as_completed(futures):
                 yield f.result()
@@ -95,7 +120,8 @@ def _dispatch(fn, jobs, context, executor, workers, ray_address):
         if started_here:
             # Join a cluster when given an address, else start a local instance.
             ray.init(address=ray_address, num_cpus=None if ray_address else (workers or os.cpu_count()),
-                     include_dashboard=False, log_to_driver=False)
+                     include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": {k: "1" for k in THREAD_VARS}})
         try:
             remote = ray.remote(_run_guarded)
             pending = [remote.remote(fn, c, d, context) for c, d in jobs]

@@ -33,12 +33,14 @@ def _cell(med: float, lo: float, hi: float, bold: bool, digits: int, show_range:
 
 def method_table(rows: list[str], methods: list[str], metrics: list[str], value: ValueFn, *,
                  mean_row: bool = True, reduction: tuple[str, str] | None = None,
-                 digits: int = 3, show_range: bool = True) -> str:
+                 digits: int = 3, show_range: bool = True, best: str | None = "min") -> str:
     """One row per item (sequence, duration...), columns ``method x metric``.
 
     Cells show the median over repeats with [min, max]; the lowest median per
     row and metric is bold. ``reduction=(baseline, proposed)`` appends, per
     metric, ``100 (baseline - proposed) / baseline`` computed on the medians.
+    ``best``: 'min' (errors), 'max' (e.g. a realtime factor) or None (no bold, for
+    quantities with a target value such as NEES).
     """
     header = ["", *[f"{m} {k}" for m in methods for k in metrics]]
     if reduction:
@@ -58,9 +60,10 @@ def method_table(rows: list[str], methods: list[str], metrics: list[str], value:
         for m in methods:
             for k in metrics:
                 med, lo, hi = table[(r, m, k)]
-                best = min((table[(r, mm, k)][0] for mm in methods
-                            if not math.isnan(table[(r, mm, k)][0])), default=math.nan)
-                cells.append(_cell(med, lo, hi, med == best and len(methods) > 1, digits,
+                meds = [table[(r, mm, k)][0] for mm in methods
+                        if not math.isnan(table[(r, mm, k)][0])]
+                top = (min if best == "min" else max)(meds, default=math.nan) if best else math.nan
+                cells.append(_cell(med, lo, hi, med == top and len(methods) > 1, digits,
                                    show_range and r != "Mean"))
         if reduction:
             base, prop = reduction

@@ -1,0 +1,272 @@
+"""The paper's experiments (Sec. V-B..V-E) as grids of cells, and the driver that runs one.
+
+An :class:`Experiment` names its test sequences, IMU modes ``(bias, noise)``,
+protocols and cell function; :func:`run_experiment` resolves the sequences under
+``--data``, expands the grid (:func:`lbdu_gtsam.eval.grid.expand`), runs it on an
+executor (:func:`lbdu_gtsam.eval.executor.run_cells`, which caches finished cells)
+and writes ``config.json``, ``metrics.json`` and, through
+:func:`lbdu_gtsam.eval.report.write_report`, ``tables.md`` and the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import re
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.eval.executor import SweepResult, run_cells
+from lbdu_gtsam.eval.grid import Cell, dumps, expand
+
+RAW_FIXED = ("raw", "fixed")
+LEARNED_LEARNED = ("learned", "learned")
+ABLATION_MODES = (RAW_FIXED, ("learned", "fixed"), ("raw", "learned"), LEARNED_LEARNED)
+MODE_LABELS = {RAW_FIXED: "Raw+Fixed", ("learned", "fixed"): "Learned+Fixed",
+               ("raw", "learned"): "Raw+Learned", LEARNED_LEARNED: "Learned+Learned"}
+OPENLOOP_MODES = ("raw", "raw-static", "linear", "learned")
+OUTAGE_DURATIONS_S = (1, 2, 3, 5, 10)
+OUTAGE_START_S = 50.0
+EUROC_TEST = ("MH_04_difficult", "V1_01_easy", "V1_03_difficult", "V2_02_medium")
+TUMVI_TEST = ("dataset-room2_512_16", "dataset-room4_512_16", "dataset-room6_512_16")
+MANIFEST = ("config.json", "metrics.json")
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One paper experiment. ``protocols(outage_start_s)`` gives the grid's protocol dicts."""
+
+    name: str
+    doc: str
+    sequences: tuple[str, ...]
+    modes: tuple[tuple[str, str], ...]
+    estimators: tuple[str, ...] = ("msckf", "smoother")
+    outage_durations_s: tuple[float, ...] = ()
+    distortion: str | None = None
+    cell_fn: str = "run_cell"
+
+    def protocols(self, outage_start_s: float) -> list[dict]:
+        protos = [{"outage": [outage_start_s, d]} for d in self.outage_durations_s]
+        if self.distortion:
+            protos = [dict(p, distortion=self.distortion) for p in protos or [{}]]
+        return protos or [{}]
+
+
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
+    Experiment("nominal", "APE/AOE on the EuRoC and TUM-VI test sequences, Raw+Fixed vs "
+               "Learned+Learned (Table IV)", EUROC_TEST + TUMVI_TEST, (RAW_FIXED, LEARNED_LEARNED)),
+    Experiment("outage", "an outage at 50 s lasting 1-10 s on the EuRoC test sequences: mean "
+               "RPE/ROE per duration (Table V), APE and recovery RPE (Fig. outage)", EUROC_TEST,
+               (RAW_FIXED, LEARNED_LEARNED), outage_durations_s=OUTAGE_DURATIONS_S),
+    Experiment("distortion", "the repeated pixel-shift ramp on V2_02: median AOE/APE over "
+               "repeats (Table VI, Fig. distortion)", ("V2_02_medium",),
+               (RAW_FIXED, LEARNED_LEARNED), distortion="paper"),
+    Experiment("ablation", "a 3 s outage at 50 s on the EuRoC test sequences, bias x noise "
+               "modes (Table VII)", EUROC_TEST, ABLATION_MODES, outage_durations_s=(3,)),
+    Experiment("filter-vs-smoother", "the same inputs through the MSCKF, the fixed-lag "
+               "smoother and batch refinement: accuracy, NEES, realtime factor", EUROC_TEST,
+               (RAW_FIXED, LEARNED_LEARNED), estimators=("msckf", "smoother", "batch")),
+    Experiment("open-loop", "open-loop gyro and strapdown integration (lbdu integrate) on the "
+               "test sequences, Raw / Raw-static / Linear / Learned (Fig. open-loop)",
+               EUROC_TEST + TUMVI_TEST, tuple((m, "-") for m in OPENLOOP_MODES),
+               estimators=("integrate",), cell_fn="run_openloop_cell"),
+)}
+
+
+def get_experiment(name: str) -> Experiment:
+    if name not in EXPERIMENTS:
+        raise DataError("experiment", f"unknown experiment {name!r}; expected one of "
+                        f"{sorted(EXPERIMENTS)}")
+    return EXPERIMENTS[name]
+
+
+def short_name(sequence: str) -> str:
+    """Table label: ``MH_04_difficult`` -> ``MH_04``, ``dataset-room2_512_16`` -> ``room2``."""
+    m = re.match(r"^(MH_\d\d|V\d_\d\d)_", sequence)
+    if m:
+        return m.group(1)
+    m = re.match(r"^dataset-(\w+?)_\d+_\d+$", sequence)
+    return m.group(1) if m else sequence
+
+
+def resolve_sequences(data: Path, wanted: list[str] | None, default: tuple[str, ...]
+                      ) -> tuple[dict[str, dict], list[str]]:
+    """``({name: {"path", "dataset"}}, missing)`` for the sequences found under ``data``.
+
+    ``data`` is a dataset root (searched recursively) or one sequence folder (then
+    that one is used). ``wanted`` names may be short (``MH_04``, ``room2``); each must
+    match one folder. Default names not found are returned in ``missing``.
+    """
+    from lbdu_gtsam.io.asl import detect_dataset, find_sequences, is_sequence_dir
+
+    data = Path(data)
+    if not data.exists():
+        raise DataError(data, "--data: folder not found")
+    found = {p.name: p for p in find_sequences(data)}
+    if not found:
+        raise DataError(data, "--data: no ASL sequence (mav0/imu0) at or below this folder")
+    missing: list[str] = []
+    if wanted:
+        names = []
+        for w in wanted:
+            hits = [n for n in found if n == w] or [n for n in found if short_name(n) == w
+                                                     or n.startswith(w)]
+            if len(hits) != 1:
+                raise DataError(data, f"--sequences: {w!r} matches {len(hits)} sequence folders "
+                                f"({', '.join(hits) or 'none'}); found: {', '.join(sorted(found))}")
+            names.append(hits[0])
+    elif is_sequence_dir(data):
+        names = [data.name]
+    else:
+        names = [n for n in default if n in found]
+        missing = [n for n in default if n not in found]
+        if not names:
+            raise DataError(data, f"--data: none of the experiment's sequences "
+                            f"({', '.join(default)}) below this folder; use --sequences")
+    return {n: {"path": str(found[n]), "dataset": detect_dataset(found[n])} for n in names}, missing
+
+
+def plan(exp: Experiment, sequences: dict[str, dict], estimators: list[str], repeats: int,
+         outage_start_s: float = OUTAGE_START_S) -> list[Cell]:
+    """The experiment's cells in a fixed order. ``raw-static`` needs a start at rest, so
+    open-loop skips it on non-EuRoC sequences."""
+    cells: list[Cell] = []
+    protos = exp.protocols(outage_start_s)
+    for name, info in sequences.items():
+        modes = [m for m in exp.modes
+                 if not (m[0] == "raw-static" and info["dataset"] != "euroc")]
+        # The open-loop integration is deterministic: one repeat is all there is.
+        n_rep = 1 if exp.cell_fn == "run_openloop_cell" else repeats
+        cells += expand(exp.name, [name], estimators, modes, n_rep, protos)
+    return cells
+
+
+def parse_models(specs: list[str] | None) -> dict[str, str]:
+    """``--model DIR`` (every dataset) or ``--model DATASET=DIR`` (repeatable) -> {dataset|'*': dir}."""
+    from lbdu_gtsam.model_dir import load_model
+
+    models: dict[str, str] = {}
+    for spec in specs or []:
+        key, _, path = spec.rpartition("=") if "=" in spec else ("*", "", spec)
+        load_model(path)  # a DataError now rather than in every cell
+        models[key] = str(Path(path).resolve())
+    return models
+
+
+def _needs_model(exp: Experiment) -> bool:
+    return any(b in ("learned", "linear") or n == "learned" for b, n in exp.modes)
+
+
+def git_state(root: Path) -> dict:
+    """``{"commit", "dirty"}`` of the repository holding ``root``; None values outside a repo."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                                text=True, check=True, timeout=10).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                cwd=root, capture_output=True, text=True, check=True,
+                                timeout=10).stdout
+        return {"commit": commit, "dirty": bool(status.strip())}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+
+
+def _versions() -> dict:
+    import numpy
+
+    import lbdu_gtsam
+    out = {"python": platform.python_version(), "numpy": numpy.__version__,
+           "lbdu_gtsam": lbdu_gtsam.__version__, "platform": platform.platform()}
+    try:
+        import gtsam
+        out["gtsam"] = getattr(gtsam, "__version__", "unknown")
+    except ImportError:
+        out["gtsam"] = None
+    return out
+
+
+def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] | None = None,
+                   repeats: int = 3, estimators: list[str] | None = None,
+                   sequences: list[str] | None = None, duration_s: float | None = None,
+                   outage_start_s: float = OUTAGE_START_S, executor: str = "local",
+                   workers: int | None = None, ray_address: str | None = None,
+                   options: dict | None = None, argv: list[str] | None = None) -> SweepResult:
+    """Run (or resume) experiment ``name`` into ``out``; returns the sweep result.
+
+    A rerun into the same ``out`` skips finished cells; it must use the same settings
+    (data, models, sequences, estimators, duration, options) or it is refused, since
+    cached cells would otherwise mix with new ones. More repeats are allowed.
+    """
+    from lbdu_gtsam.eval import cells as cell_module
+    from lbdu_gtsam.eval.report import write_report
+    from lbdu_gtsam.runner import ESTIMATORS
+
+    exp = get_experiment(name)
+    if repeats < 1:
+        raise DataError("--repeats", f"expected >= 1, got {repeats}")
+    estimators = list(estimators or exp.estimators)
+    if exp.cell_fn == "run_cell":
+        unknown = [e for e in estimators if e not in ESTIMATORS]
+        if unknown:
+            raise DataError("--estimators", f"{', '.join(unknown)} not available; registered: "
+                            f"{', '.join(sorted(ESTIMATORS))}")
+    else:
+        estimators = list(exp.estimators)
+    models = models or {}
+    seqs, missing = resolve_sequences(data, sequences, exp.sequences)
+    if _needs_model(exp):
+        lacking = sorted({i["dataset"] for i in seqs.values()
+                          if i["dataset"] not in models and "*" not in models})
+        if lacking:
+            raise DataError("--model", f"experiment {name!r} runs learned modes: give a model "
+                            f"directory for {', '.join(lacking)} (--model DIR or --model "
+                            "DATASET=DIR)")
+    cells = plan(exp, seqs, estimators, repeats, outage_start_s)
+    settings = {"experiment": name, "data": str(Path(data).resolve()), "models": models,
+                "sequences": seqs, "estimators": estimators, "duration_s": duration_s,
+                "outage_start_s": outage_start_s, "options": options or {}}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    _check_resume(out, settings)
+    config = {**settings, "repeats": repeats, "missing_sequences": missing,
+              "modes": [list(m) for m in exp.modes], "description": exp.doc,
+              "executor": executor, "workers": workers, "ray_address": ray_address,
+              "git": git_state(Path(__file__).resolve().parent), "versions": _versions(),
+              "command": argv if argv is not None else ["python", *sys.argv],
+              "cells": [c.key for c in cells]}
+    (out / "config.json").write_text(dumps(config) + "\n")
+    ctx = {"sequences": seqs, "models": models, "duration_s": duration_s,
+           "options": options or {}}
+    fn = getattr(cell_module, exp.cell_fn)
+    res = run_cells(fn, cells, out, ctx, executor=executor, workers=workers,
+                    ray_address=ray_address)
+    write_metrics(out, cells, res)
+    write_report(out)
+    return res
+
+
+def _check_resume(out: Path, settings: dict) -> None:
+    path = out / "config.json"
+    if not path.is_file():
+        return
+    try:
+        old = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(path, f"invalid JSON: {e.msg}", line=e.lineno) from None
+    differ = [k for k, v in settings.items() if json.loads(dumps(v)) != old.get(k)]
+    if differ:
+        raise DataError(path, f"this run directory was made with other settings "
+                        f"({', '.join(differ)}); use a new --out", field=differ[0])
+
+
+def write_metrics(out: Path, cells: list[Cell], res: SweepResult) -> Path:
+    """``metrics.json``: every finished cell (in grid order) with its metrics, and the failures."""
+    rows = [{"cell": c.to_json(), "metrics": res.results[c.key]} for c in cells
+            if c.key in res.results]
+    failed = [{"cell": c.to_json(), "error": res.failed[c.key].strip().splitlines()[-1],
+               "traceback": res.failed[c.key]} for c in cells if c.key in res.failed]
+    path = out / "metrics.json"
+    path.write_text(dumps({"cells": rows, "failed": failed}) + "\n")
+    return path
