@@ -40,8 +40,22 @@ def _run_guarded(fn: CellFn, cell: Cell, cell_dir: str, context: dict) -> tuple[
         metrics = fn(cell, cell_dir_p, context)
     except Exception:  # noqa: BLE001 - every failure is recorded and reported, not hidden
         return cell.key, None, traceback.format_exc()
-    (cell_dir_p / "result.json").write_text(dumps({"cell": cell.to_json(), "metrics": metrics}))
+    # Write then rename: an interrupted sweep never leaves a half-written result behind.
+    tmp = cell_dir_p / "result.json.tmp"
+    tmp.write_text(dumps({"cell": cell.to_json(), "metrics": metrics}))
+    os.replace(tmp, cell_dir_p / "result.json")
     return cell.key, metrics, None
+
+
+def _cached(path: Path, cell: Cell) -> dict | None:
+    """The stored metrics of ``cell``, or None when it has to run (missing or unreadable)."""
+    try:
+        stored = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if stored.get("cell") != json.loads(dumps(cell.to_json())):
+        raise ValueError(f"{path}: holds a different cell than {cell.key}; remove it to rerun")
+    return stored["metrics"]
 
 
 def run_cells(fn: CellFn, cells: list[Cell], out_dir: Path, context: dict, *,
@@ -53,11 +67,11 @@ def run_cells(fn: CellFn, cells: list[Cell], out_dir: Path, context: dict, *,
     results: dict[str, dict] = {}
     todo: list[Cell] = []
     for c in cells:
-        done = cells_dir / c.key / "result.json"
-        if done.is_file():
-            results[c.key] = json.loads(done.read_text())["metrics"]
-        else:
+        metrics = _cached(cells_dir / c.key / "result.json", c)
+        if metrics is None:
             todo.append(c)
+        else:
+            results[c.key] = metrics
     skipped = len(results)
     failed: dict[str, str] = {}
     jobs = [(c, str(cells_dir / c.key)) for c in todo]

@@ -45,23 +45,47 @@ class Cell:
 
     @property
     def key(self) -> str:
-        """Filesystem-safe unique id; also the cache key for skipping finished cells."""
-        proto = "-".join(f"{k}{_fmt(v)}" for k, v in self.protocol) or "nominal"
-        seq = self.sequence.replace("/", "_")
-        return f"{seq}__{proto}__{self.estimator}__{self.bias}-{self.noise}__r{self.repeat}"
+        """Filesystem-safe unique id; also the cache key for skipping finished cells.
 
-    def to_json(self) -> dict:
+        A readable prefix plus a digest of every field (experiment and ``extra``
+        included, numbers normalized so 5 and 5.0 agree): two cells share a key
+        only if they are the same run.
+        """
+        proto = "-".join(f"{k}{_fmt(v)}" for k, v in self.protocol) or "noprotocol"
+        seq = self.sequence.replace("/", "_")
+        ident = json.dumps(_canonical(self._fields()), sort_keys=True)
+        digest = hashlib.sha256(ident.encode()).hexdigest()[:10]
+        return (f"{seq}__{proto}__{self.estimator}__{self.bias}-{self.noise}"
+                f"__r{self.repeat}__{digest}")
+
+    def _fields(self) -> dict:
         d = asdict(self)
         d["protocol"] = dict(self.protocol)
         d["extra"] = dict(self.extra)
-        d["seed"] = self.seed
-        d["key"] = self.key
         return d
+
+    def to_json(self) -> dict:
+        return {**self._fields(), "seed": self.seed, "key": self.key}
+
+
+def _canonical(v: object) -> object:
+    """Numbers as floats, sequences as lists: one spelling per value for the digest."""
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return v
+    if isinstance(v, (int, float)):
+        return float(v)
+    if isinstance(v, dict):
+        return {str(k): _canonical(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_canonical(x) for x in v]
+    return str(v)
 
 
 def _fmt(v: object) -> str:
     if isinstance(v, (list, tuple)):
         return "x".join(_fmt(x) for x in v)
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
     return str(v).replace(".", "p")
 
 

@@ -12,22 +12,31 @@ import numpy as np
 ValueFn = Callable[[str, str, str], Sequence[float]]
 
 
+def _finite(values: Sequence[float]) -> list[float]:
+    return [float(x) for x in values if x is not None and math.isfinite(x)]
+
+
 def summarize(values: Sequence[float]) -> tuple[float, float, float]:
-    """(median, min, max) over repeats; NaN when there are none."""
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    """(median, min, max) over the finite repeats; NaN when there are none.
+
+    Missing or non-finite repeats (a diverged run) are excluded here and shown
+    by :func:`method_table` as ``(k/n)``, so they never vanish from a table.
+    """
+    v = np.asarray(_finite(values), dtype=float)
     if v.size == 0:
         return (math.nan, math.nan, math.nan)
     return float(np.median(v)), float(v.min()), float(v.max())
 
 
-def _cell(med: float, lo: float, hi: float, bold: bool, digits: int, show_range: bool) -> str:
-    if math.isnan(med):
-        return "–"
-    s = f"{med:.{digits}f}"
-    if bold:
+def _cell(med: float, lo: float, hi: float, bold: bool, digits: int, show_range: bool,
+          n_ok: int, n: int) -> str:
+    s = "–" if math.isnan(med) else f"{med:.{digits}f}"
+    if bold and not math.isnan(med):
         s = f"**{s}**"
     if show_range and hi > lo:
         s += f" [{lo:.{digits}f}, {hi:.{digits}f}]"
+    if n_ok < n:
+        s += f" ({n_ok}/{n} finite)"
     return s
 
 
@@ -46,7 +55,9 @@ def method_table(rows: list[str], methods: list[str], metrics: list[str], value:
     if reduction:
         header += [f"red. {k} %" for k in metrics]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    table = {(r, m, k): summarize(value(r, m, k)) for r in rows for m in methods for k in metrics}
+    raw = {(r, m, k): list(value(r, m, k)) for r in rows for m in methods for k in metrics}
+    table = {key: summarize(v) for key, v in raw.items()}
+    counts = {key: (len(_finite(v)), len(v)) for key, v in raw.items()}
     out_rows = list(rows)
     if mean_row and len(rows) > 1:
         for m in methods:
@@ -64,7 +75,7 @@ def method_table(rows: list[str], methods: list[str], metrics: list[str], value:
                         if not math.isnan(table[(r, mm, k)][0])]
                 top = (min if best == "min" else max)(meds, default=math.nan) if best else math.nan
                 cells.append(_cell(med, lo, hi, med == top and len(methods) > 1, digits,
-                                   show_range and r != "Mean"))
+                                   show_range and r != "Mean", *counts.get((r, m, k), (1, 1))))
         if reduction:
             base, prop = reduction
             for k in metrics:

@@ -38,7 +38,9 @@ def test_seed_depends_on_sequence_and_repeat_only() -> None:
     assert all(len(s) == 1 for s in by_seq_rep.values())
     # ...and repeats/sequences differ.
     assert len({next(iter(s)) for s in by_seq_rep.values()}) == len(by_seq_rep)
-    assert seed_for("MH_04", 0) == seed_for("MH_04", 0)
+    # Stable across processes and machines (sha256, not the salted str hash):
+    # the literal pins it, so cached sweeps stay valid across releases.
+    assert seed_for("MH_04", 0) == 1695034031
     assert len({c.key for c in cells}) == len(cells)
     c = cells[3]
     assert cell_from_json(json.loads(json.dumps(c.to_json()))) == c
@@ -81,3 +83,32 @@ def test_method_table_bold_mean_and_reduction() -> None:
     assert row_a.endswith("+66.7 |")           # (0.3 - 0.1) / 0.3
     assert "**0.500**" in row_b and row_b.endswith("-100.0 |")
     assert "| Mean | **0.400** | 0.550 |" in mean  # the lower mean is bold
+
+
+def test_cell_key_covers_every_field_and_normalizes_numbers() -> None:
+    base = Cell("nominal", "MH_04", "msckf", "raw", "fixed", 0, (("outage", (50, 5)),))
+    assert base.key == Cell("nominal", "MH_04", "msckf", "raw", "fixed", 0,
+                            (("outage", (50.0, 5.0)),)).key
+    others = [Cell("ablation", "MH_04", "msckf", "raw", "fixed", 0, base.protocol),
+              Cell("nominal", "MH_04", "msckf", "raw", "fixed", 0, base.protocol, (("lr", 1e-3),)),
+              Cell("nominal", "MH_04", "msckf", "raw", "fixed", 0, base.protocol, (("lr", 1e-2),))]
+    assert len({base.key, *(c.key for c in others)}) == 4
+
+
+def test_interrupted_or_foreign_results_are_not_trusted(tmp_path: Path) -> None:
+    cells = expand("t", ["ok"], ["msckf"], [("raw", "fixed")], repeats=1)
+    d = tmp_path / "cells" / cells[0].key
+    d.mkdir(parents=True)
+    (d / "result.json").write_text('{"cell": {"trunc')  # a write cut short
+    res = run_cells(_noisy_cell, cells, tmp_path, {"offset": 0.0}, workers=1)
+    assert res.skipped == 0 and cells[0].key in res.results
+    other = expand("t", ["ok"], ["msckf"], [("learned", "fixed")], repeats=1)[0]
+    (d / "result.json").write_text(json.dumps({"cell": other.to_json(), "metrics": {}}))
+    with pytest.raises(ValueError, match="holds a different cell"):
+        run_cells(_noisy_cell, cells, tmp_path, {"offset": 0.0}, workers=1)
+
+
+def test_table_counts_diverged_repeats() -> None:
+    md = method_table(["A"], ["raw", "lbdu"], ["APE"],
+                      lambda r, m, k: [0.1, float("nan"), None] if m == "lbdu" else [0.2])
+    assert "**0.100** (1/3 finite)" in md and "(1/1" not in md
