@@ -30,6 +30,8 @@ from lbdu_gtsam.types import Sequence
 
 ESTIMATORS: dict[str, str] = {
     "msckf": "lbdu_gtsam.msckf.filter:run_msckf",
+    "smoother": "lbdu_gtsam.smoother.fixed_lag:run_smoother",
+    "batch": "lbdu_gtsam.smoother.batch:run_batch",
 }
 
 # Eqvio extrinsics and the sequence calibration must agree this well (rad, m).
@@ -67,9 +69,13 @@ def _is_eqvio_csv(path: Path) -> bool:
         return f.readline().lstrip().startswith("row_type")
 
 
-def make_tracks(seq: Sequence, vision: str, seed: int) -> tuple[object, dict]:
+def make_tracks(seq: Sequence, vision: str, seed: int,
+                distortion: str | None = None) -> tuple[object, dict]:
     """Tracks for ``--vision`` and notes: ``simulate``, ``tracks:FILE`` (saved tracks
-    or an EqVIO csv), ``klt`` (the sequence's images) or ``none`` (IMU only)."""
+    or an EqVIO csv), ``klt`` (the sequence's images) or ``none`` (IMU only).
+
+    ``distortion`` (a ``--distortion`` spec) is applied to the images for ``klt``,
+    which then tracks the shifted images; the caller applies it to the other tracks."""
     from lbdu_gtsam.io.asl import require_calib
 
     if vision == "none":
@@ -82,8 +88,11 @@ def make_tracks(seq: Sequence, vision: str, seed: int) -> tuple[object, dict]:
         from lbdu_gtsam.vision.klt import track_klt
         if not seq.image_paths:
             raise DataError(seq.path, "--vision klt needs the camera images (mav0/cam0/data)")
+        from lbdu_gtsam.vision.protocols import parse_distortion
         cam_t = np.asarray(seq.cam_t_ns)[:len(seq.image_paths)]
-        return track_klt(seq.image_paths, cam_t, calib, t0_ns=seq.t0_ns), {"vision": "klt"}
+        ramp = parse_distortion(distortion) if distortion else None
+        return (track_klt(seq.image_paths, cam_t, calib, distortion=ramp, t0_ns=seq.t0_ns),
+                {"vision": "klt", "distortion": "images" if ramp else None})
     if vision.startswith("tracks:"):
         path = Path(vision[len("tracks:"):])
         if not path.is_file():
@@ -127,7 +136,7 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
         model = bind(seq.imu, cfg.model, bias=cfg.bias, noise=cfg.noise, noise_params=seq.noise)
     except ValueError as e:
         raise DataError("--model/--bias/--noise", str(e)) from None
-    tracks, notes = make_tracks(seq, cfg.vision, cfg.seed)
+    tracks, notes = make_tracks(seq, cfg.vision, cfg.seed, cfg.distortion)
     options = dict(cfg.options)
     T_BC = _extrinsics(seq, notes)
     if T_BC is not None:
@@ -135,10 +144,12 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
     if cfg.vision.startswith("tracks:") and tracks.num_frames:
         # A track file may cover part of the sequence: stop where its frames end.
         options["end_ns"] = int(tracks.frame_t_ns[-1])
-    if tracks is not None and (cfg.outage or cfg.distortion):
+    # KLT tracked the distorted images already; other tracks get the shift here.
+    track_distortion = None if cfg.vision == "klt" else cfg.distortion
+    if tracks is not None and (cfg.outage or track_distortion):
         from lbdu_gtsam.vision.protocols import apply_protocols
         tracks = apply_protocols(tracks, seq.calib, seq.t0_ns, outage=cfg.outage,
-                                 distortion=cfg.distortion)
+                                 distortion=track_distortion)
     if cfg.init == "gt":
         x0 = initial_state.from_ground_truth(seq, model)
     elif cfg.init == "static":

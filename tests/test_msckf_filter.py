@@ -1,8 +1,11 @@
-"""The MSCKF on synthetic data that matches its assumptions: consistency (NEES),
-equivalences, the learned-bias path, visual outage and faulty input."""
+"""The MSCKF on the project's simulator (``lbdu simulate``'s continuous-time
+trajectory, white IMU noise, semi-synthetic tracks without outliers): consistency
+(NEES), equivalences, the learned-bias path, visual outage and faulty input; and
+exactness on data generated with the filter's own zero-order-hold integration."""
 
 from __future__ import annotations
 
+import dataclasses
 
 import numpy as np
 import pytest
@@ -13,9 +16,37 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.estimator import EstimationProblem, InitialState
 from lbdu_gtsam.imu_model import BoundImuModel, bind_raw, fixed_noise_psd
 from lbdu_gtsam.msckf import MsckfOptions, run_msckf
-from lbdu_gtsam.types import ImuSamples, Sequence
+from lbdu_gtsam.sim import simulate
+from lbdu_gtsam.types import GRAVITY_MPS2, ImuSamples, Sequence
 from lbdu_gtsam.vision.protocols import apply_protocols
+from lbdu_gtsam.vision.synth import SynthConfig, simulate_tracks
 from lbdu_gtsam.vision.tracks import FeatureTracks
+
+
+def _sim(duration_s: float, seed: int, *, imu_noise: bool = True) -> msckf_synth.Synthetic:
+    """``lbdu simulate`` (euroc-like) without the bias law and quantization, which the
+    raw filter does not model; the ground truth's own bias is then zero."""
+    seq = simulate(None, "euroc-like", duration_s=duration_s, seed=seed, noise=imu_noise,
+                   bias=False, quantize=False)
+    tracks = simulate_tracks(seq, seed=seed, config=SynthConfig(outlier_fraction=0.0))
+    gt = seq.gt
+    return msckf_synth.Synthetic(seq, tracks, gt.R_WB, gt.v_WB, gt.p_WB, np.c_[gt.b_g, gt.b_a])
+
+
+def _zoh_imu(s: msckf_synth.Synthetic, seed: int) -> msckf_synth.Synthetic:
+    """The same run with the IMU the filter's zero-order hold reproduces exactly
+    (``w_k = Log(R_k^T R_k+1) / dt``, ``a_k = R_k^T (dv_k / dt - g)``) plus white noise at
+    the datasheet densities. Point samples of the continuous-time trajectory lag
+    this by half a sample, a model error large enough to break NEES (see below)."""
+    dt = 0.005
+    R, v = s.R_WB, s.v_WB
+    w = so3.log(np.swapaxes(R[:-1], 1, 2) @ R[1:]) / dt
+    a = np.einsum("nji,nj->ni", R[:-1], np.diff(v, axis=0) / dt - [0.0, 0.0, -GRAVITY_MPS2])
+    rng = np.random.default_rng(seed)
+    sd = np.r_[np.full(3, s.seq.noise.gyro_noise), np.full(3, s.seq.noise.accel_noise)]
+    u = np.r_[np.c_[w, a], np.c_[w, a][-1:]] + sd / np.sqrt(dt) * rng.standard_normal((len(R), 6))
+    seq = dataclasses.replace(s.seq, imu=ImuSamples(s.seq.imu.t_ns, u[:, :3], u[:, 3:]))
+    return dataclasses.replace(s, seq=seq)
 
 
 def _x0(s: msckf_synth.Synthetic, e0: np.ndarray | None = None) -> InitialState:
@@ -40,6 +71,8 @@ def _run(s, model=None, tracks="same", x0=None, **options):
 
 
 def test_noise_free_data_is_tracked_exactly():
+    """On data integrated with the filter's own zero-order hold (``msckf_synth``):
+    no model error at all, so the estimate is the truth to rounding."""
     s = msckf_synth.make(5.0, seed=3, sigma_px=0.0, imu_noise=False, n_landmarks=400)
     res = _run(s, sigma_px=0.1)
     e = _errors(s, res)
@@ -49,13 +82,19 @@ def test_noise_free_data_is_tracked_exactly():
 
 @pytest.mark.slow
 def test_monte_carlo_nees_lies_in_the_chi2_band():
-    """Average NEES of the pose (6-dof: dtheta, dp) and of the full 15-dof IMU state
-    over M runs; each run starts from an error drawn from the filter's P0."""
+    """Average NEES of the pose (6-dof: dtheta, dp) over M simulated runs with the
+    filter's own IMU model (:func:`_zoh_imu`), each from an error drawn from P0: in
+    the chi^2 band. The full 15-dof NEES must not be above it (the truth's bias is
+    constant, the filter allows a random walk: conservative there).
+
+    With the simulator's point-sampled IMU instead, the pose ANEES over these runs
+    climbs to ~16 by 10 s (band 4-8.3): the zero-order hold is the dominant model
+    error, not a small one."""
     M, sig0 = 10, np.repeat(MsckfOptions().init_sigma, 3)
     nees6, nees15 = [], []
     pose = np.r_[0:3, 6:9]
     for run in range(M):
-        s = msckf_synth.make(10.0, seed=100 + run, n_landmarks=600)
+        s = _zoh_imu(_sim(10.0, seed=100 + run), seed=run)
         e0 = sig0 * np.random.default_rng(run).standard_normal(15)
         res = _run(s, x0=_x0(s, e0), store_cov=True)
         e = _errors(s, res)
@@ -63,11 +102,12 @@ def test_monte_carlo_nees_lies_in_the_chi2_band():
         nees15.append(np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0]))
         P6, e6 = P[:, pose][:, :, pose], e[:, pose]
         nees6.append(np.einsum("ni,ni->n", e6, np.linalg.solve(P6, e6[..., None])[..., 0]))
-    for nees, dof in ((nees6, 6), (nees15, 15)):
-        anees = np.mean(nees, axis=0)                       # over runs, per frame
-        lo, hi = chi2.ppf([0.025, 0.975], dof * M) / M
-        assert lo < anees.mean() < hi, (dof, anees.mean(), lo, hi)
-        assert np.mean((anees > lo) & (anees < hi)) > 0.9
+    anees = np.mean(nees6, axis=0)                          # over runs, per frame
+    lo, hi = chi2.ppf([0.025, 0.975], 6 * M) / M
+    assert lo < anees.mean() < hi, (anees.mean(), lo, hi)
+    assert np.mean((anees > lo) & (anees < hi)) > 0.9
+    anees15 = np.mean(nees15, axis=0)
+    assert np.mean(anees15 < chi2.ppf(0.975, 15 * M) / M) > 0.9, anees15.mean()
 
 
 def test_zero_bias_ode_equals_the_random_walk_filter():
@@ -77,7 +117,7 @@ def test_zero_bias_ode_equals_the_random_walk_filter():
         def step(self, k, b, dt):
             return b + np.zeros(6) * dt, np.zeros((6, 6))
 
-    s = msckf_synth.make(4.0, seed=5, n_landmarks=400)
+    s = _sim(4.0, seed=5)
     raw = bind_raw(s.seq.imu, s.seq.noise)
     ode = BoundImuModel(s.seq.imu, ZeroOde(), fixed_noise_psd(s.seq.noise, len(s.seq.imu)),
                         raw.bias_walk_psd)
@@ -96,10 +136,10 @@ def test_learned_bias_path_uses_the_model_mean_and_jacobian():
         def step(self, k, b, dt):
             return b - b / tau * dt, -np.eye(6) / tau
 
-    s = msckf_synth.make(2.0, seed=6, n_landmarks=10)
+    s = _sim(2.0, seed=6)
     raw = bind_raw(s.seq.imu, s.seq.noise)
     model = BoundImuModel(s.seq.imu, Decay(), raw.noise_psd, raw.bias_walk_psd)
-    x0 = _x0(s)
+    x0 = dataclasses.replace(_x0(s), b=np.r_[0.01, -0.02, 0.005, 0.1, 0.05, -0.2])
     res = _run(s, model, tracks=None, x0=x0)
     n = np.searchsorted(s.seq.imu.t_ns, res.t_ns)           # samples since the start
     np.testing.assert_allclose(res.b, x0.b * (1 - 0.005 / tau) ** n[:, None], rtol=1e-12)
@@ -115,7 +155,7 @@ def test_learned_bias_path_uses_the_model_mean_and_jacobian():
 
 
 def test_visual_outage_grows_the_error_and_it_recovers():
-    s = msckf_synth.make(20.0, seed=7, n_landmarks=600)
+    s = _sim(20.0, seed=7)
     tracks = apply_protocols(s.tracks, s.seq.calib, s.seq.t0_ns, outage=(8.0, 4.0))
     res = _run(s, tracks=tracks)
     t = (res.t_ns - s.seq.t0_ns) * 1e-9
@@ -132,7 +172,7 @@ def test_visual_outage_grows_the_error_and_it_recovers():
 
 @pytest.fixture(scope="module")
 def nominal():
-    s = msckf_synth.make(8.0, seed=8, n_landmarks=500)
+    s = _sim(8.0, seed=8)
     res = _run(s)
     return s, float(np.linalg.norm(_errors(s, res)[-1, 6:9]))
 
@@ -192,7 +232,7 @@ def test_nan_feature_observations_are_dropped(nominal):
 
 
 def test_no_features_runs_imu_only():
-    s = msckf_synth.make(3.0, seed=9, n_landmarks=10)
+    s = _sim(3.0, seed=9)
     empty = s.tracks.select(np.zeros(s.tracks.num_obs, bool))
     res = _run(s, tracks=empty)
     assert len(res.t_ns) == empty.num_frames and res.diagnostics["features_used"] == 0

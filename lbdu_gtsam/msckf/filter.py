@@ -28,10 +28,11 @@ from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
 class MsckfOptions:
     """Filter settings, read from ``problem.options`` by field name.
 
-    ``window`` clones (the paper's W=10); ``sigma_px`` feature noise in px, divided
-    by ``fx`` for normalized coordinates; ``min_track_obs`` observations needed to
-    use a track; ``init_sigma`` initial std of ``[theta rad, v m/s, p m, b_g rad/s,
-    b_a m/s^2]``; ``imu_gap_factor``: an IMU interval longer than this times the
+    ``window`` clones (the paper's W=10); ``sigma_px`` feature noise in px (isotropic
+    in the image, mapped through the undistortion per observation); ``min_track_obs``
+    observations needed to use a track; ``max_update_features`` caps the features of
+    one update, longest tracks first (as OpenVINS' ``max_msckf_in_update``);
+    ``init_sigma`` initial std of ``[theta rad, v m/s, p m, b_g rad/s, b_a m/s^2]``; ``imu_gap_factor``: an IMU interval longer than this times the
     median is reported as a gap (it is still integrated). Zero-velocity update:
     when the median displacement of the features over ``zupt_frames`` frames is
     below ``max(zupt_disparity_px, 2 sigma_px)`` (over at least ``zupt_min_tracks``
@@ -46,6 +47,7 @@ class MsckfOptions:
     window: int = 10
     sigma_px: float = 1.0
     min_track_obs: int = 3
+    max_update_features: int = 60
     chi2_gate: bool = True
     init_sigma: tuple[float, float, float, float, float] = (0.01, 0.05, 0.01, 0.01, 0.1)
     imu_gap_factor: float = 2.5
@@ -198,7 +200,11 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
     if problem.tracks is not None and calib is None and "fx" not in problem.options:
         raise DataError(seq.path, "feature tracks given but no camera calibration (fx, T_BC)")
     fx = float(problem.options.get("fx", calib.intrinsics[0] if calib is not None else 1.0))
-    var = (opts.sigma_px / fx) ** 2
+    if not opts.sigma_px > 0:
+        raise DataError("options", f"expected sigma_px > 0, got {opts.sigma_px!r}",
+                        field="sigma_px")
+    # An ``fx`` option (tests, calibration-free tracks) means a distortion-free pinhole.
+    whitener = _whitener(calib if "fx" not in problem.options else None, fx, opts.sigma_px)
 
     imu = problem.model.imu
     n_gaps = _check_imu(np.asarray(imu.t_ns, dtype=np.int64), imu.gyro_radps, imu.accel_mps2,
@@ -211,9 +217,10 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
 
     tracks = problem.tracks
     offsets = tracks.frame_slices() if tracks is not None else None
-    obs: dict[int, list[tuple[int, float, float]]] = {}   # track id -> (clone id, x, y)
+    obs: dict[int, list[tuple]] = {}   # track id -> [(clone id, x, y, W row-major 2x2)]
     diag = {"imu_gaps": n_gaps, "nan_observations": 0, "duplicate_observations": 0,
             "features_used": 0, "features_gated": 0, "features_untriangulated": 0,
+            "features_capped": 0,
             "updates_failed": 0, "zero_velocity_updates": 0, "frames": 0}
     out_t, out_R, out_p, out_v, out_b, out_cov, out_P = [], [], [], [], [], [], []
     t_start = time.perf_counter()
@@ -225,19 +232,21 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
         clone = state.augment(t_c)
         if fi >= 0:
             t0 = time.perf_counter()
-            _add_observations(tracks, offsets, fi, clone.id, obs, diag)
+            _add_observations(tracks, offsets, fi, clone.id, whitener, obs, diag)
             if opts.zupt_disparity_px > 0 and _at_rest(obs, clone.id, fx, opts):
                 _zero_velocity_update(state, opts.zupt_sigma_mps ** 2, diag)
-            selected = _select_tracks(state, obs, clone.id, opts)
+            selected = _select_tracks(state, obs, clone.id, opts, diag)
             if selected:
-                _update(state, selected, T_BC, var, opts, diag)
+                _update(state, selected, T_BC, opts, diag)
             timer.add("update", t0)
         if len(state.clones) > opts.window:
             oldest = state.clones[0].id
             for tid in list(obs):
-                obs[tid] = [o for o in obs[tid] if o[0] != oldest]
-                if not obs[tid]:
-                    del obs[tid]
+                o = obs[tid]   # in clone order: only the first can be the oldest
+                if o[0][0] == oldest:
+                    del o[0]
+                    if not o:
+                        del obs[tid]
             state.marginalize(0)
         diag["frames"] += 1
         out_t.append(t_c)
@@ -263,8 +272,17 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
         cov_diag=np.asarray(out_cov).reshape(-1, NB), timing_s=timing, diagnostics=diag)
 
 
-def _add_observations(tracks, offsets, fi: int, clone_id: int,
-                      obs: dict[int, list[tuple[int, float, float]]], diag: dict) -> None:
+def _whitener(calib, fx: float, sigma_px: float):
+    """Per-observation 2x2 whitener of normalized-coordinate residuals:
+    ``D / sigma_px``, ``D = d uv / d xy`` of the camera model (``fx I`` without one)."""
+    if calib is None:
+        return lambda xy: np.broadcast_to(fx / sigma_px * np.eye(2), (len(xy), 2, 2))
+    from lbdu_gtsam.vision.camera import distort_jacobian
+    return lambda xy: distort_jacobian(calib, xy) / sigma_px
+
+
+def _add_observations(tracks, offsets, fi: int, clone_id: int, whitener,
+                      obs: dict[int, list[tuple]], diag: dict) -> None:
     s, e = int(offsets[fi]), int(offsets[fi + 1])
     ids = np.asarray(tracks.obs_track[s:e])
     xy = np.asarray(tracks.xy_norm[s:e], dtype=float)
@@ -274,15 +292,15 @@ def _add_observations(tracks, offsets, fi: int, clone_id: int,
         diag["nan_observations"] += n
         warnings.warn(f"frame {fi}: {n} feature observation(s) with NaN/inf coordinates "
                       "dropped", stacklevel=3)
+    ids, xy = ids[finite], xy[finite]
+    W = whitener(xy).reshape(-1, 4)
     seen = set()
-    for tid, (x, y), ok in zip(ids.tolist(), xy.tolist(), finite.tolist()):
-        if not ok:
-            continue
+    for tid, row in zip(ids.tolist(), np.c_[xy, W].tolist()):
         if tid in seen:
             diag["duplicate_observations"] += 1
             continue
         seen.add(tid)
-        obs.setdefault(tid, []).append((clone_id, x, y))
+        obs.setdefault(tid, []).append((clone_id, *row))
 
 
 def _at_rest(obs: dict, clone_id: int, fx: float, opts: MsckfOptions) -> bool:
@@ -308,10 +326,11 @@ def _zero_velocity_update(state: MsckfState, var: float, diag: dict) -> None:
     diag["zero_velocity_updates"] += 1
 
 
-def _select_tracks(state: MsckfState, obs: dict, clone_id: int,
-                   opts: MsckfOptions) -> list[list[tuple[int, float, float]]]:
+def _select_tracks(state: MsckfState, obs: dict, clone_id: int, opts: MsckfOptions,
+                   diag: dict) -> list[list[tuple]]:
     """Tracks to use now: those that ended (not seen in this frame) and, when the
-    window is over-full, those seen by the oldest clone. They leave ``obs``."""
+    window is over-full, those seen by the oldest clone; at most
+    ``max_update_features``, the longest. They leave ``obs``."""
     window_full = len(state.clones) > opts.window
     oldest = state.clones[0].id
     selected = []
@@ -324,48 +343,62 @@ def _select_tracks(state: MsckfState, obs: dict, clone_id: int,
                 del obs[tid]
             elif lost:
                 del obs[tid]
+    if len(selected) > opts.max_update_features:
+        selected.sort(key=len, reverse=True)
+        diag["features_capped"] += len(selected) - opts.max_update_features
+        del selected[opts.max_update_features:]
     return selected
 
 
-def _update(state: MsckfState, selected: list, T_BC: np.ndarray, var: float,
-            opts: MsckfOptions, diag: dict) -> None:
+def _update(state: MsckfState, selected: list, T_BC: np.ndarray, opts: MsckfOptions,
+            diag: dict) -> None:
+    """One EKF update from all ``selected`` tracks, in one padded batch."""
     state.sync()
     first = state.clones[0].id
     R_all = np.asarray([c.R_WB for c in state.clones])
     p_all = np.asarray([c.p_WB for c in state.clones])
-    rows_r, rows_H = [], []
-    for o in selected:
-        a = np.asarray(o)
-        idx = a[:, 0].astype(int) - first
-        xy = a[:, 1:]
-        R_WB, p_WB = R_all[idx], p_all[idx]
-        R_WC, p_WC = upd.camera_poses(R_WB, p_WB, T_BC)
-        p_W = upd.triangulate(R_WC, p_WC, xy)
-        jac = None if p_W is None else upd.feature_jacobians(R_WB, p_WB, T_BC, p_W, xy)
-        if jac is None:
-            diag["features_untriangulated"] += 1
-            continue
-        r, H_x, H_f = jac
-        r_o, H_o = upd.nullspace_project(r, H_x, H_f)
-        cols = (NB + CLONE_DIM * idx[:, None] + np.arange(CLONE_DIM)).ravel()
-        if opts.chi2_gate:
-            try:
-                stat = upd.chi2_statistic(r_o, H_o, state.P[np.ix_(cols, cols)], var)
-            except np.linalg.LinAlgError:
-                stat = np.inf
-            if not stat <= upd.chi2_95(len(r_o)):
-                diag["features_gated"] += 1
-                continue
-        H = np.zeros((len(r_o), state.dim))
-        H[:, cols] = H_o
-        rows_r.append(r_o)
-        rows_H.append(H)
-        diag["features_used"] += 1
-    if not rows_r:
+    F, m = len(selected), max(len(o) for o in selected)
+    n_obs = np.array([len(o) for o in selected])
+    valid = np.arange(m) < n_obs[:, None]
+    a = np.zeros((F, m, 7))
+    a[valid] = np.concatenate(selected)
+    # Padded slots: the first view's clone and pose, zero whitener (no weight).
+    a[..., 0] = np.where(valid, a[..., 0], a[:, :1, 0])
+    idx = a[..., 0].astype(int) - first
+    xy, W = a[..., 1:3], a[..., 3:].reshape(F, m, 2, 2)
+    R_WB, p_WB = R_all[idx], p_all[idx]
+    p_W, ok = upd.triangulate(*upd.camera_poses(R_WB, p_WB, T_BC), xy, valid)
+    r, H_x, H_f, ok_j = upd.feature_jacobians(R_WB, p_WB, T_BC, p_W, xy, valid)
+    ok &= ok_j
+    diag["features_untriangulated"] += int((~ok).sum())
+    if not np.any(ok):
         return
-    r, H = upd.compress(np.concatenate(rows_r), np.vstack(rows_H))
+    r, H_x, H_f = upd.whiten(W[ok], r[ok], H_x[ok], H_f[ok])
+    r_o, H_o = upd.nullspace_project(r, H_x, H_f)
+    # Each feature's rows over all clone columns (the IMU columns are zero); padded
+    # views (zero columns) go to a scratch block so they overwrite nothing.
+    n_cl = len(state.clones)
+    idx = np.where(valid[ok], idx[ok], n_cl)
+    cols = (CLONE_DIM * idx[:, :, None] + np.arange(CLONE_DIM)).reshape(len(r_o), -1)
+    Fo, k = r_o.shape
+    H = np.zeros((Fo, k, CLONE_DIM * (n_cl + 1)))
+    H[np.arange(Fo)[:, None, None], np.arange(k)[None, :, None], cols[:, None, :]] = H_o
+    H = H[..., :CLONE_DIM * n_cl]
+    dof = 2 * n_obs[ok] - 3
+    if opts.chi2_gate:
+        passed = upd.chi2_statistic(r_o, H, state.P[NB:, NB:]) <= upd.chi2_95(dof)
+        diag["features_gated"] += int((~passed).sum())
+        r_o, H, dof = r_o[passed], H[passed], dof[passed]
+        if not len(r_o):
+            return
+    diag["features_used"] += len(r_o)
+    # Drop the padding's zero rows; compress once, update once.
+    keep = np.arange(k) < dof[:, None]
+    r, H_c = upd.compress(r_o[keep], H[keep])
+    H = np.zeros((len(r), state.dim))
+    H[:, NB:] = H_c
     try:
-        dx, P = upd.ekf_update(state.P, H, r, var)
+        dx, P = upd.ekf_update(state.P, H, r)
     except np.linalg.LinAlgError:
         diag["updates_failed"] += 1
         warnings.warn("visual update skipped: innovation covariance not positive definite",

@@ -45,6 +45,28 @@ def distort(calib: CameraCalib, xy_norm: np.ndarray) -> np.ndarray:
     return _to_px(calib, xy_d)
 
 
+def distort_jacobian(calib: CameraCalib, xy_norm: np.ndarray) -> np.ndarray:
+    """``d uv_px / d xy_norm`` (N,2,2) at undistorted normalized coordinates (N,2).
+
+    Its inverse maps pixel noise into normalized coordinates: the covariance of
+    ``undistort(uv)`` is ``J^-1 Sigma_px J^-T`` to first order.
+    """
+    xy = np.asarray(xy_norm, dtype=np.float64).reshape(-1, 2)
+    if calib.distortion_model == "radtan":
+        J = _radtan(calib.distortion, xy)[1]
+    else:
+        # xy_d = s(r) xy with s = theta_d(atan r) / r: J = s I + (s'(r) / r) xy xy^T.
+        r = np.hypot(xy[:, 0], xy[:, 1])
+        theta_d, dtheta_d = _equidistant(calib.distortion, np.arctan(r))
+        small = r < 1e-6   # s -> 1, s'/r * xy xy^T = O(r^2): the identity
+        rs = np.where(small, 1.0, r)
+        s = np.where(small, 1.0, theta_d / rs)
+        ds_r = np.where(small, 0.0, (dtheta_d / (1.0 + rs * rs) - s) / (rs * rs))
+        J = s[:, None, None] * np.eye(2) + ds_r[:, None, None] * xy[:, :, None] * xy[:, None, :]
+    fx, fy = calib.intrinsics[:2]
+    return np.array([[fx], [fy]]) * J
+
+
 def undistort(calib: CameraCalib, uv_px: np.ndarray) -> np.ndarray:
     """Undistorted normalized coordinates (N,2) of distorted pixels (N,2).
 
