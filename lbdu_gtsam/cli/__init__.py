@@ -15,7 +15,7 @@ import sys
 from lbdu_gtsam.errors import DataError
 
 # Order is the order shown in ``lbdu --help``.
-COMMANDS = ["info", "convert", "eval", "simulate", "features", "train", "integrate", "run", "diagnose", "experiment", "report", "bench"]
+COMMANDS = ["demo", "info", "convert", "eval", "simulate", "features", "train", "integrate", "run", "diagnose", "experiment", "report", "bench"]
 
 
 def build_parser() -> argparse.ArgumentParser:
