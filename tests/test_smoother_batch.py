@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 
+import gtsam
 import numpy as np
 import pytest
+from gtsam.symbol_shorthand import V
 
 from lbdu_gtsam.cli import main
 from lbdu_gtsam.errors import DataError
@@ -13,6 +15,7 @@ from lbdu_gtsam.estimator import EstimationProblem, InitialState
 from lbdu_gtsam.imu_model import bind_raw
 from lbdu_gtsam.io.tum import read_tum
 from lbdu_gtsam.sim.simulate import simulate
+from lbdu_gtsam.smoother import batch
 from lbdu_gtsam.smoother.batch import run_batch
 from lbdu_gtsam.vision.synth import simulate_tracks
 
@@ -85,3 +88,36 @@ def test_lbdu_run_writes_the_msckf_outputs(estimator, tmp_path, capsys):
         assert (out / "trajectory_smoothed.tum").is_file()
     else:
         assert (out / "trajectory_fixed_lag.tum").is_file()
+
+
+REAL_LM = gtsam.LevenbergMarquardtOptimizer
+
+
+class DivergingLM:
+    """GTSAM's LM whose optimum has a non-finite velocity at keyframe 3."""
+
+    def __init__(self, graph, values, params):
+        self.inner = REAL_LM(graph, values, params)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def optimize(self):
+        est = self.inner.optimize()
+        est.update(V(3), np.full(3, np.inf))
+        return est
+
+
+def test_batch_returns_its_initial_values_when_lm_diverges(problem, monkeypatch):
+    short = EstimationProblem(problem.seq, problem.model, problem.tracks, problem.x0,
+                              {"end_ns": int(problem.x0.t_ns + 4e9), "batch_init": "imu"})
+    good = run_batch(short)
+    monkeypatch.setattr(batch.gtsam, "LevenbergMarquardtOptimizer", DivergingLM)
+    res = run_batch(short)
+    assert good.diagnostics["batch_failed"] is None
+    assert res.diagnostics["batch_failed"] == "estimate of keyframe 3: non-finite state"
+    assert res.diagnostics["final_error"] == res.diagnostics["initial_error"]
+    assert np.isfinite(res.p_WB).all() and np.isfinite(res.v_WB).all()
+    # The initial values: the IMU dead reckoning, which LM moved away from.
+    e_init, e_good = (rms_position_error(problem.seq, r.t_ns, r.p_WB) for r in (res, good))
+    assert e_init > e_good

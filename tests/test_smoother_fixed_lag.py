@@ -11,7 +11,10 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import L
 
+from lbdu_gtsam import so3
 from lbdu_gtsam.estimator import EstimationProblem, InitialState
+from lbdu_gtsam.factors.preintegration import (imu_params, imu_segments, preintegrate,
+                                               to_gtsam_bias)
 from lbdu_gtsam.imu_model import BoundImuModel, bind_raw, fixed_noise_psd
 from lbdu_gtsam.sim.simulate import simulate
 from lbdu_gtsam.smoother import fixed_lag
@@ -169,4 +172,94 @@ def test_recovers_from_gtsam_indeterminant_system(perfect):
     assert res.diagnostics["resets"] == 1
     assert "Indeterminate linear system" in res.diagnostics["reset_reasons"][0]
     assert len(res.t_ns) == res.diagnostics["keyframes"]
+    assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
+
+
+class PoisonedSmoother(FailingSmoother):
+    """A real iSAM2 smoother whose estimate, from call ``fail_at`` on (once, or for
+    good with ``forever``), has a non-finite velocity: a diverged window that
+    raises nothing, as ill-conditioned IMU factors leave it."""
+
+    forever = False
+
+    def calculateEstimate(self):
+        FailingSmoother.calls += 1
+        est = self.inner.calculateEstimate()
+        if FailingSmoother.calls == self.fail_at or (self.forever
+                                                     and FailingSmoother.calls >= self.fail_at):
+            key = max(k for k in est.keys() if chr(gtsam.Symbol(k).chr()) == "v")
+            est.update(key, np.full(3, np.nan))
+        return est
+
+
+def all_finite(res) -> bool:
+    t_s, p_s, q_s = res.trajectories["smoothed"]
+    return all(np.isfinite(a).all() for a in (res.p_WB, res.q_WB_wxyz, res.v_WB, res.b, p_s, q_s))
+
+
+def test_resets_on_a_non_finite_estimate(perfect, monkeypatch):
+    seq, tracks = perfect
+    FailingSmoother.calls, PoisonedSmoother.forever = 0, False
+    monkeypatch.setattr(fixed_lag.gtsam, "IncrementalFixedLagSmoother", PoisonedSmoother)
+    res = run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
+                                         gt_start(seq), {"sigma_px": 0.05}))
+    assert res.diagnostics["resets"] == 1
+    assert "non-finite state" in res.diagnostics["reset_reasons"][0]
+    assert res.diagnostics["dead_reckoned_keyframes"] == []
+    assert len(res.t_ns) == res.diagnostics["keyframes"] and all_finite(res)
+    assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
+
+
+def test_dead_reckons_when_no_window_can_be_started(perfect, monkeypatch):
+    seq, tracks = perfect
+    FailingSmoother.calls, PoisonedSmoother.forever = 0, True
+    monkeypatch.setattr(fixed_lag.gtsam, "IncrementalFixedLagSmoother", PoisonedSmoother)
+    res = run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
+                                         gt_start(seq), {"sigma_px": 0.05}))
+    K = res.diagnostics["keyframes"]
+    dead = res.diagnostics["dead_reckoned_keyframes"]
+    # One estimate per update (no extra iterations), the first keyframe 0's: from
+    # the 20th, keyframe 19's, none is good; each keyframe tries both restarts, then coasts.
+    assert dead == list(range(19, K))
+    assert res.diagnostics["resets"] == 1 + 2 * len(dead)
+    assert len(res.t_ns) == K and all_finite(res)
+    assert position_errors(seq, res.t_ns[:19], res.p_WB[:19]).max() < 2e-2
+    # Each coasted keyframe is the IMU dead reckoning of the one before, from the
+    # last good state (18) on, with its bias held.
+    for k in range(19, K):
+        prev = gtsam.NavState(gtsam.Rot3(so3.quat_to_matrix(res.q_WB_wxyz[k - 1])),
+                              res.p_WB[k - 1], res.v_WB[k - 1])
+        seg = imu_segments(seq.imu.t_ns, int(res.t_ns[k - 1]), int(res.t_ns[k]))
+        pim = preintegrate(seq.imu, seg, fixed_noise_psd(seq.noise, len(seg.k)),
+                           bias_hat_ga=res.b[18], params=imu_params())
+        pred = pim.predict(prev, to_gtsam_bias(res.b[18]))
+        np.testing.assert_allclose(res.p_WB[k], pred.position(), atol=1e-9)
+        np.testing.assert_allclose(res.v_WB[k], pred.velocity(), atol=1e-9)
+        np.testing.assert_array_equal(res.b[k], res.b[18])
+    # Noise-free IMU: the coasted stretch drifts only by the velocity error it
+    # started with (the pose is neither frozen nor lost).
+    assert position_errors(seq, res.t_ns, res.p_WB).max() < 0.3
+
+
+def test_resets_on_an_implausible_estimate(perfect):
+    """A factor with absurd information (a 1e3 m/s velocity 'measurement') makes the
+    window converge to a finite but impossible state: reset, then track again."""
+    seq, tracks = perfect
+    vio = FixedLagVio(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
+                                        gt_start(seq), {"sigma_px": 0.05}))
+    step = vio.step
+
+    def step_with_absurd_factor(n):
+        if n == 30:
+            g = gtsam.NonlinearFactorGraph()
+            g.add(gtsam.PriorFactorVector(fixed_lag.V(29), np.array([1e3, 0.0, 0.0]),
+                                          gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+            vio.add_factors(g, gtsam.Values())
+        step(n)
+
+    vio.step = step_with_absurd_factor
+    res = vio.run()
+    assert res.diagnostics["resets"] == 1
+    assert "speed" in res.diagnostics["reset_reasons"][0]
+    assert np.linalg.norm(res.v_WB, axis=1).max() < 5.0 and all_finite(res)
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2

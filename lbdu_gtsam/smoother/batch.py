@@ -8,7 +8,9 @@ starts from its smoothed trajectory; ``"imu"`` dead-reckons from the initial sta
 The IMU factors are preintegrated about the initial bias estimates; the learned
 factors re-roll their ODE when LM moves a bias far enough
 (:mod:`lbdu_gtsam.factors.interval`), the native ones use GTSAM's first-order
-bias correction.
+bias correction. Should LM fail (GTSAM raises, or its optimum is not a plausible
+state at some keyframe: :func:`~lbdu_gtsam.smoother.graph.implausible_state`),
+the result is the initial values and ``diagnostics['batch_failed']`` says why.
 """
 
 from __future__ import annotations
@@ -24,8 +26,9 @@ from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
 from lbdu_gtsam.smoother.fixed_lag import FixedLagVio, camera_for
-from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, keyframe_schedule,
-                                       nav_from_state, prior_factors, resolve_imu_factor)
+from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, implausible_state,
+                                       keyframe_schedule, nav_from_state, prior_factors,
+                                       resolve_imu_factor)
 
 BATCH_INITS = ("smoother", "imu")
 
@@ -54,6 +57,8 @@ def _initial_states(problem: EstimationProblem, opts: GraphOptions, mode: str, k
         link = ImuLink(problem.model, mode, opts, int(kf_t[n - 1]), int(kf_t[n]), n,
                        from_gtsam_bias(bias[-1]))
         nv, b = link.predict(nav[-1], bias[-1])
+        if implausible_state(nv, b, opts):
+            nv, b = link.predict_held_bias(nav[-1], bias[-1])
         nav.append(nv)
         bias.append(b)
     return nav, bias, extra
@@ -92,11 +97,21 @@ def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t:
     return graph, values, n_smart
 
 
+def _first_implausible(est: gtsam.Values, K: int, opts: GraphOptions) -> str | None:
+    for n in range(K):
+        why = implausible_state(gtsam.NavState(est.atPose3(X(n)), est.atVector(V(n))),
+                                est.atConstantBias(B(n)), opts)
+        if why:
+            return f"estimate of keyframe {n}: {why}"
+    return None
+
+
 def run_batch(problem: EstimationProblem) -> EstimatorResult:
     """``--estimator batch``: the LM optimum of the whole run at every keyframe.
 
     ``trajectories``: ``fixed_lag`` (filtered) and ``fixed_lag_smoothed`` when
-    initialized from the smoother. ``diagnostics``: LM errors and iterations.
+    initialized from the smoother. ``diagnostics``: LM errors and iterations, and
+    ``batch_failed`` (None, or why the initial values were returned).
     No ``cov_diag`` (whole-run marginals are not cheap).
     """
     t_start = time.perf_counter()
@@ -114,18 +129,25 @@ def run_batch(problem: EstimationProblem) -> EstimatorResult:
     params.setMaxIterations(int(problem.options.get("batch_iterations", 50)))
     t_opt = time.perf_counter()
     lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    est = lm.optimize()
+    K = len(kf_t)
+    try:
+        est = lm.optimize()
+        failed = _first_implausible(est, K, opts)
+    except RuntimeError as e:  # GTSAM's exceptions arrive as RuntimeError
+        failed = " ".join(str(e).split())[:160]
+    if failed is not None:
+        est = values
     t_opt = time.perf_counter() - t_opt
 
-    K = len(kf_t)
     R = np.stack([est.atPose3(X(n)).rotation().matrix() for n in range(K)])
     p = np.stack([est.atPose3(X(n)).translation() for n in range(K)])
     v = np.stack([est.atVector(V(n)) for n in range(K)])
     b = np.stack([from_gtsam_bias(est.atConstantBias(B(n))) for n in range(K)])
+    e0 = graph.error(values)
     trajectories, diag = {}, {"imu_factor": mode, "keyframes": K, "smart_factors": n_smart,
-                              "batch_init": extra["batch_init"],
-                              "initial_error": graph.error(values), "final_error": lm.error(),
-                              "iterations": lm.iterations()}
+                              "batch_init": extra["batch_init"], "initial_error": e0,
+                              "final_error": e0 if failed else lm.error(),
+                              "iterations": lm.iterations(), "batch_failed": failed}
     fl = extra.get("fixed_lag")
     if fl is not None:
         trajectories["fixed_lag"] = (fl.t_ns, fl.p_WB, fl.q_WB_wxyz)

@@ -7,11 +7,19 @@ and re-added in the same update; a segment whose oldest keyframe leaves is
 marginalized with it). Keyframes, lag and the other settings:
 :class:`~lbdu_gtsam.smoother.graph.GraphOptions`.
 
-Failures (iSAM2's ``IndeterminantLinearSystemException``, #1179/#561, or any other
-error GTSAM raises in an update) are caught: the window is rebuilt from the last
-estimate, dead-reckoned to the current keyframe, with priors
-(``reset_prior_scale`` times the initial sigmas), and the run goes on; each reset
-is recorded in ``diagnostics['resets']``.
+Failures are caught: iSAM2's ``IndeterminantLinearSystemException`` (#1179/#561)
+or any other error GTSAM raises in an update, and a window estimate that is
+non-finite or implausible (:func:`~lbdu_gtsam.smoother.graph.implausible_state`).
+The latter is how a weak IMU fails, with no exception: at 10x the datasheet noise
+(or a learned model's) one Gauss-Newton step on MH_04's first low-parallax smart
+factors puts the accelerometer bias at 1e3 m/s^2, and the next ones at 1e100. Nothing of
+such a window is kept: it is rebuilt at the current keyframe from the state
+dead-reckoned from the last good estimate (or that estimate itself) with priors
+(``RESET_PRIOR_SCALE`` times the initial sigmas); ``diagnostics['resets']`` and
+``['reset_reasons']`` record each. While no window can be started, each keyframe
+is dead-reckoned from the last good state (bias held when the learned bias
+rollout is not usable) and listed in ``diagnostics['dead_reckoned_keyframes']``.
+So every emitted state passed the check: the smoother never emits a non-finite pose.
 """
 
 from __future__ import annotations
@@ -27,12 +35,16 @@ from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
 from lbdu_gtsam.io.asl import require_calib
 from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, NormalizedCamera,
-                                       keyframe_schedule, nav_from_state, prior_factors,
-                                       resolve_imu_factor)
+                                       implausible_state, keyframe_schedule, nav_from_state,
+                                       prior_factors, resolve_imu_factor)
 from lbdu_gtsam.smoother.vision import SmartTracks
 from lbdu_gtsam.types import seconds
 
 RESET_PRIOR_SCALE = 10.0
+
+
+class DivergedEstimate(RuntimeError):
+    """A window's estimate failed :func:`implausible_state`; handled like GTSAM's errors."""
 
 
 def isam2_params(relinearize_threshold: float = 0.01) -> gtsam.ISAM2Params:
@@ -73,7 +85,7 @@ class FixedLagVio:
         self.cov = np.full((K, 15), np.nan)
         self.diag = {"imu_factor": self.mode, "lag_s": self.opts.lag_s, "keyframes": K,
                      "keyframe_every": self.opts.keyframe_every, "resets": 0,
-                     "reset_reasons": []}
+                     "reset_reasons": [], "dead_reckoned_keyframes": []}
         self.t_update = 0.0
         self.links: list[ImuLink] = []
 
@@ -117,6 +129,8 @@ class FixedLagVio:
         link = ImuLink(self.problem.model, self.mode, self.opts, int(self.kf_t[n - 1]),
                        int(self.kf_t[n]), n, from_gtsam_bias(self.bias[n - 1]))
         nav, bias = link.predict(self.nav[n - 1], self.bias[n - 1])
+        if implausible_state(nav, bias, self.opts):
+            nav, bias = link.predict_held_bias(self.nav[n - 1], self.bias[n - 1])
         if self.smoother is None:  # no window since a failed restart
             self._restart(n, nav, bias)
             return
@@ -156,6 +170,7 @@ class FixedLagVio:
                 self._note_reset(n, e)
         self.smoother = None
         self.nav[n], self.bias[n] = nav, bias
+        self.diag["dead_reckoned_keyframes"].append(n)
 
     # -- internals ----------------------------------------------------------------
     def _window_start_after(self, n: int) -> int:
@@ -190,28 +205,39 @@ class FixedLagVio:
             self.t_update += time.perf_counter() - t
 
     def _read_estimate(self, n: int) -> None:
-        est = self.smoother.calculateEstimate()
-        self.nav[n] = gtsam.NavState(est.atPose3(X(n)), est.atVector(V(n)))
-        self.bias[n] = est.atConstantBias(B(n))
+        window = self._checked_window()
+        self.nav[n], self.bias[n] = window[n]
         if self.opts.covariance:
             self.cov[n] = marginal_variances(self.smoother, n, self.nav[n].attitude().matrix())
-        self._keep_smoothed(est)
+        self._keep_smoothed(window)
 
-    def _keep_smoothed(self, est: gtsam.Values) -> None:
-        """The latest estimate of every keyframe still in the window; what leaves the
-        window keeps its last one: the fixed-lag smoothed trajectory."""
+    def _checked_window(self) -> dict[int, tuple[gtsam.NavState, gtsam.imuBias.ConstantBias]]:
+        """Every keyframe in the window with its estimate; :class:`DivergedEstimate`
+        if any is not a plausible state."""
+        est = self.smoother.calculateEstimate()
+        window = {}
         for key in est.keys():
             s = gtsam.Symbol(key)
             if chr(s.chr()) == "x":
-                n = int(s.index())
-                self.smoothed_nav[n] = gtsam.NavState(est.atPose3(key), est.atVector(V(n)))
-                self.smoothed_bias[n] = est.atConstantBias(B(n))
+                m = int(s.index())
+                window[m] = (gtsam.NavState(est.atPose3(key), est.atVector(V(m))),
+                             est.atConstantBias(B(m)))
+                why = implausible_state(*window[m], self.opts)
+                if why:
+                    raise DivergedEstimate(f"estimate of keyframe {m}: {why}")
+        return window
+
+    def _keep_smoothed(self, window: dict) -> None:
+        """The latest estimate of every keyframe still in the window; what leaves the
+        window keeps its last one: the fixed-lag smoothed trajectory."""
+        for m, (nav, bias) in window.items():
+            self.smoothed_nav[m], self.smoothed_bias[m] = nav, bias
 
     def _snapshot_window(self) -> None:
         if self.smoother is None:
             return
         try:
-            self._keep_smoothed(self.smoother.calculateEstimate())
+            self._keep_smoothed(self._checked_window())
         except RuntimeError as e:  # the window keeps its last good estimates
             self._note_reset(len(self.kf_t) - 1, e)
 

@@ -30,8 +30,9 @@ from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.factors.interval import DEFAULT_REROLL, ImuInterval
 from lbdu_gtsam.factors.learned_imu import learned_imu_factor
 from lbdu_gtsam.factors.neural_bias import neural_bias_factor
-from lbdu_gtsam.factors.preintegration import (combined_params, imu_params, imu_segments,
-                                               preintegrate, to_gtsam_bias, to_gtsam_order)
+from lbdu_gtsam.factors.preintegration import (combined_params, from_gtsam_bias, imu_params,
+                                               imu_segments, preintegrate, to_gtsam_bias,
+                                               to_gtsam_order)
 from lbdu_gtsam.imu_model import BoundImuModel, RandomWalkBias
 
 IMU_FACTORS = ("auto", "learned", "native", "combined")
@@ -74,6 +75,12 @@ class GraphOptions:
     prior_vel_mps: float = 0.05
     prior_gyro_bias_radps: float = 5e-3
     prior_accel_bias_mps2: float = 0.1
+    # A window estimate beyond these is diverged, not a pose of any platform in
+    # these datasets (EuRoC/TUM-VI fly < 3 m/s; their MEMS biases are < 0.05 rad/s
+    # and < 0.5 m/s^2): the smoother resets instead of building on it.
+    max_speed_mps: float = 50.0
+    max_gyro_bias_radps: float = 1.0
+    max_accel_bias_mps2: float = 5.0
 
     @classmethod
     def from_options(cls, options: dict) -> "GraphOptions":
@@ -128,7 +135,8 @@ class ImuLink:
     def __init__(self, model: BoundImuModel, mode: str, opts: GraphOptions,
                  t_i_ns: int, t_j_ns: int, n: int, b_i_ga: np.ndarray) -> None:
         i, j = n - 1, n
-        self.mode = mode
+        self.mode, self.model = mode, model
+        self.t_i_ns, self.t_j_ns = t_i_ns, t_j_ns
         if mode == "learned":
             self.interval = ImuInterval(model, t_i_ns, t_j_ns, b_i_ga, reroll_threshold=(
                 opts.reroll_gyro_radps, opts.reroll_accel_mps2))
@@ -158,6 +166,34 @@ class ImuLink:
             return (iv.pim.predict(nav_i, iv.virtual_bias(b)),
                     gtsam.imuBias.ConstantBias(bj[:3], bj[3:]))
         return self.pim.predict(nav_i, b_i), b_i
+
+    def predict_held_bias(self, nav_i: gtsam.NavState, b_i: gtsam.imuBias.ConstantBias
+                          ) -> tuple[gtsam.NavState, gtsam.imuBias.ConstantBias]:
+        """Dead reckoning with the bias held at ``b_i``: finite from a finite state
+        whatever the learned bias dynamics do (the fallback when their rollout is not)."""
+        if self.mode != "learned":
+            return self.predict(nav_i, b_i)
+        seg = imu_segments(self.model.imu.t_ns, self.t_i_ns, self.t_j_ns)
+        pim = preintegrate(self.model.imu, seg, self.model.noise_psd[seg.k],
+                           bias_hat_ga=from_gtsam_bias(b_i), params=imu_params())
+        return pim.predict(nav_i, b_i), b_i
+
+
+def implausible_state(nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias,
+                      opts: GraphOptions) -> str | None:
+    """Why ``(nav, bias)`` cannot be an estimate (non-finite, or beyond the
+    ``max_*`` limits of ``opts``), or None when it can."""
+    R, p, v = nav.attitude().matrix(), nav.position(), nav.velocity()
+    b_g, b_a = bias.gyroscope(), bias.accelerometer()
+    if not all(np.isfinite(x).all() for x in (R, p, v, b_g, b_a)):
+        return "non-finite state"
+    if np.linalg.norm(v) > opts.max_speed_mps:
+        return f"speed {np.linalg.norm(v):.3g} m/s > {opts.max_speed_mps:g}"
+    if np.abs(b_g).max() > opts.max_gyro_bias_radps:
+        return f"gyro bias {np.abs(b_g).max():.3g} rad/s > {opts.max_gyro_bias_radps:g}"
+    if np.abs(b_a).max() > opts.max_accel_bias_mps2:
+        return f"accel bias {np.abs(b_a).max():.3g} m/s^2 > {opts.max_accel_bias_mps2:g}"
+    return None
 
 
 def prior_factors(n: int, nav: gtsam.NavState, b: gtsam.imuBias.ConstantBias,
