@@ -175,7 +175,12 @@ def evaluate(seq: Sequence, result: EstimatorResult) -> dict:
     covered = seq.gt.covered(result.t_ns)
     if covered.sum() < 3:
         return {"note": f"only {int(covered.sum())} estimates inside the ground truth"}
-    return eval_metrics(est, seq.gt).to_dict()
+    try:
+        return eval_metrics(est, seq.gt).to_dict()
+    except DataError as e:
+        # A diverged run still gets its timing and diagnostics written; the metrics say why
+        # there are no numbers instead of the whole run failing.
+        return {"diverged": True, "note": str(e)}
 
 
 def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None

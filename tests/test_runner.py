@@ -108,3 +108,23 @@ def test_real_v1_01_eqvio_tracks(euroc_root, tmp_path):
     assert 29.9 < (result.t_ns[-1] - result.t_ns[0]) * 1e-9 < 30.1
     assert result.diagnostics["features_gated"] > 0       # the known association errors
     assert metrics["ape_m"] < 0.2 and metrics["aoe_deg"] < 3.0
+
+
+def _diverging(problem):
+    """The MSCKF, then a blow-up halfway: what a bad learned model can do."""
+    from lbdu_gtsam.msckf.filter import run_msckf
+
+    result = run_msckf(problem)
+    result.p_WB[len(result.p_WB) // 2:] = np.nan
+    return result
+
+
+def test_a_diverged_run_still_writes_its_outputs(sim_dir, tmp_path, monkeypatch):
+    from lbdu_gtsam import runner
+
+    monkeypatch.setitem(runner.ESTIMATORS, "diverging", f"{__name__}:_diverging")
+    out = tmp_path / "run"
+    _, metrics = runner.run(RunConfig(data=sim_dir, estimator="diverging", duration_s=4.0), out)
+    assert metrics["diverged"] is True and "non-finite pose" in metrics["note"]
+    assert json.loads((out / "metrics.json").read_text()) == metrics
+    assert (out / "timing.json").is_file() and (out / "run.json").is_file()
