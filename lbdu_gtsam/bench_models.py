@@ -52,9 +52,7 @@ def bench_train(args: argparse.Namespace) -> int:
         dtype = model.cfg.torch_dtype
         seqs_u = [torch.as_tensor(seq.u, dtype=dtype)]
         for stage in trainer.STAGES:
-            n = pre.noise_window if stage == "noise" else pre.window
-            L = n if stage == "noise" else n * pre.chunk_windows
-            per = pre.noise_batch if stage == "noise" else max(pre.batch // pre.chunk_windows, 1)
+            n, L, per, _ = trainer.stage_shape(stage, pre)
             ch = trainer.make_chunks([seq], L, n, dtype)
             opts = trainer._optimizers(model, stage, pre)
             idx = torch.arange(per)

@@ -22,7 +22,7 @@ input-dependent part of the first layer precomputed for the whole sequence.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
@@ -64,16 +64,17 @@ def fixed_noise_psd(noise: ImuNoise, n: int) -> np.ndarray:
 
 @dataclass
 class BoundImuModel:
-    """An IMU model bound to one sequence. ``dt_s[k] = t_{k+1} - t_k`` (N-1,)."""
+    """An IMU model bound to one sequence. ``dt_s[k] = t_{k+1} - t_k`` (N-1,) s,
+    computed once at construction (``step`` runs per sample)."""
 
     imu: ImuSamples
     bias: BiasDynamics
     noise_psd: np.ndarray
     bias_walk_psd: np.ndarray
+    dt_s: np.ndarray = field(init=False, repr=False)
 
-    @property
-    def dt_s(self) -> np.ndarray:
-        return np.diff(seconds(self.imu.t_ns, int(self.imu.t_ns[0])))
+    def __post_init__(self) -> None:
+        self.dt_s = np.diff(seconds(self.imu.t_ns, int(self.imu.t_ns[0])))
 
     def step(self, k: int, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.bias.step(k, b, float(self.dt_s[k]))

@@ -8,8 +8,9 @@ causal spline slopes ``u'`` (:func:`lbdu_gtsam.spline.knot_slopes`), stacked as
 - :class:`BiasODE`: ``db/dt = f(b, S, S')`` with separate residual MLPs ``f_g``
   (reads ``b_g``) and ``f_a`` (reads ``b_a``), so ``df/db`` is block diagonal.
   Inputs are normalized (``b / bias_scale``, ``(s - in_mean) / in_std``); the
-  output is ``rate_scale * MLP`` because bias rates are tiny (1e-5..1e-3 per s)
-  and Adam steps of O(lr) on O(1) weights would otherwise be far too coarse.
+  output is ``rate_scale * MLP`` with ``rate_scale`` at physical bias rates
+  (1e-5 rad/s^2, 1e-4 m/s^3), so that Adam steps of O(lr) on O(1) weights move
+  the field by amounts a 100 s rollout can tolerate.
   The last layer starts at zero: the untrained model is a constant bias.
 - :class:`UncertaintyNet`: for every sample ``k`` a causal window of the last
   ``noise_window`` raw samples (left-padded by repeating the first) goes through
@@ -23,6 +24,7 @@ causal spline slopes ``u'`` (:func:`lbdu_gtsam.spline.knot_slopes`), stacked as
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -39,12 +41,27 @@ class ModelConfig:
     in_mean: list[float] = field(default_factory=lambda: [0.0] * 12)
     in_std: list[float] = field(default_factory=lambda: [1.0] * 12)
     bias_scale: tuple[float, float] = (0.05, 0.2)     # rad/s, m/s^2
-    rate_scale: tuple[float, float] = (1e-3, 1e-2)    # rad/s^2, m/s^3 per unit MLP output
+    # rad/s^2, m/s^3 per unit MLP output: physical bias rates. A 100 s rollout that
+    # drifts by the b0 rule's error (~2e-3 rad/s on EuRoC) has 2e-5 rad/s^2; at 1e-3
+    # one Adam step (lr 5e-3) on the output weights moved f by ~1e-4 rad/s^2.
+    rate_scale: tuple[float, float] = (1e-5, 1e-4)
     noise_window: int = 16               # samples seen by the uncertainty encoder
     noise_hidden: int = 32
-    # log of the datasheet densities squared, gyro x3 then accel x3.
-    noise_log_psd0: list[float] = field(default_factory=lambda: [0.0] * 6)
+    # log of the datasheet densities squared, gyro x3 then accel x3; None: those of
+    # ``dataset`` (euroc, tumvi), so the default untrained model is the fixed-noise one.
+    noise_log_psd0: list[float] | None = None
     dtype: str = "float64"
+
+    def __post_init__(self) -> None:
+        if self.noise_log_psd0 is None:
+            from lbdu_gtsam.types import EUROC_NOISE, TUMVI_NOISE
+
+            sheets = {"euroc": EUROC_NOISE, "tumvi": TUMVI_NOISE}
+            if self.dataset not in sheets:
+                raise ValueError(f"no datasheet noise for dataset {self.dataset!r}; "
+                                 "pass noise_log_psd0")
+            n = sheets[self.dataset]
+            self.noise_log_psd0 = [math.log(n.gyro_noise ** 2)] * 3 + [math.log(n.accel_noise ** 2)] * 3
 
     def to_json(self) -> dict:
         return asdict(self)

@@ -10,7 +10,7 @@ from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.imu_model import LearnedBiasDynamics, bind, bind_raw, fixed_noise_psd, imu_inputs
 from lbdu_gtsam.model_dir import load_model, save_model
 from lbdu_gtsam.models import ImuModel, ModelConfig, bias_jacobian
-from lbdu_gtsam.types import EUROC_NOISE, ImuSamples
+from lbdu_gtsam.types import EUROC_NOISE, TUMVI_NOISE, ImuSamples
 
 torch.set_num_threads(1)
 LOG_PSD0 = np.log([EUROC_NOISE.gyro_noise ** 2] * 3 + [EUROC_NOISE.accel_noise ** 2] * 3).tolist()
@@ -25,9 +25,10 @@ def _imu(n=120, seed=0):
 
 def _model(trained=False, seed=0):
     torch.manual_seed(seed)
+    # rates 100x the physical default so 0.6 s of rollout moves the bias measurably
     m = ImuModel(ModelConfig(width=16, in_mean=[0.0] * 6 + [0.0] * 6,
                              in_std=[0.3] * 3 + [1.0] * 3 + [50.0] * 6, noise_hidden=8,
-                             noise_log_psd0=LOG_PSD0))
+                             rate_scale=(1e-3, 1e-2), noise_log_psd0=LOG_PSD0))
     if trained:  # what training does: the zero-initialized last layers move
         with torch.no_grad():
             for p in m.parameters():
@@ -96,6 +97,24 @@ def test_uncertainty_untrained_is_fixed_and_causal():
     assert not torch.allclose(out[50:], out2[50:])
     # chunked evaluation equals one pass
     torch.testing.assert_close(net(u, chunk=7).detach(), out)
+
+
+def test_default_config_is_the_fixed_noise_model():
+    imu = _imu()
+    u = torch.as_tensor(np.c_[imu.gyro_radps, imu.accel_mps2])
+    for cfg, sheet in ((ModelConfig(), EUROC_NOISE), (ModelConfig(dataset="tumvi"), TUMVI_NOISE)):
+        with torch.no_grad():
+            psd = np.exp(ImuModel(cfg).noise(u).numpy())
+        np.testing.assert_allclose(psd, fixed_noise_psd(sheet, len(imu)), rtol=1e-12)
+    with pytest.raises(ValueError, match="noise_log_psd0"):
+        ModelConfig(dataset="sim")
+
+
+def test_bound_dt_is_computed_once():
+    imu = _imu()
+    bound = bind_raw(imu, EUROC_NOISE)
+    np.testing.assert_allclose(bound.dt_s, np.diff(imu.t_ns) * 1e-9, rtol=1e-12)
+    assert bound.dt_s is bound.dt_s  # an attribute, not a per-call np.diff over the stream
 
 
 def test_model_dir_round_trip_and_bind(tmp_path):

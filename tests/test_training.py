@@ -12,7 +12,9 @@ from lbdu_gtsam.preintegration import predict, preintegrate
 from lbdu_gtsam.training import losses
 from lbdu_gtsam.training.data import prepare
 from lbdu_gtsam.training.splits import split
-from lbdu_gtsam.training.trainer import PRESETS, make_chunks, train
+from lbdu_gtsam.models import ImuModel, ModelConfig
+from lbdu_gtsam.training.data import TrainSeq
+from lbdu_gtsam.training.trainer import PRESETS, fit_linear, make_chunks, stage_shape, train
 
 torch.set_num_threads(1)
 T = torch.float64
@@ -79,8 +81,9 @@ def test_initial_bias_rule_and_chunks(tiny, euroc_root):
 def test_resume_continues_exactly(tiny, tmp_path):
     from lbdu_gtsam.types import EUROC_NOISE
 
+    # 80-sample stage-1 windows: GT covers only 4 s of the slice
     pre = replace(PRESETS["cpu-quick"], width=8, epochs=2, batch=20, noise_epochs=1,
-                  noise_batch=4, noise_hidden=4)
+                  noise_batch=4, noise_hidden=4, gyro_window=80, gyro_batch=4)
     kw = dict(stages=["gyro", "accel", "noise"], preset=pre, noise=EUROC_NOISE, dataset="euroc",
               seed=3, progress=False)
     straight = train(tiny, tmp_path / "a", **kw)
@@ -94,3 +97,42 @@ def test_resume_continues_exactly(tiny, tmp_path):
     for name in ("bias.f_g.out.weight", "bias.f_a.out.weight", "linear.c_g", "noise.d_g.2.weight"):
         assert not torch.equal(sa[name], fresh.state_dict()[name]), name
     assert (tmp_path / "a/config.json").is_file() and (tmp_path / "a/state_dict.pt").is_file()
+
+
+def test_stage_shapes():
+    q = PRESETS["cpu-quick"]
+    assert stage_shape("gyro", q) == (1000, 1000, 8, q.epochs)  # one 5 s window per chunk
+    assert stage_shape("accel", q) == (16, 160, 20, q.epochs)
+    assert stage_shape("noise", q) == (40, 40, 64, q.noise_epochs)
+    p = PRESETS["paper"]
+    assert stage_shape("gyro", p) == stage_shape("accel", p) == (16, 160, 100, 1600)
+
+
+def test_fit_linear_recovers_planted_calibration():
+    """GT from true rates and specific forces; the IMU reads ``A^-1 (x - c)``: the
+    Gauss-Newton fit must return ``A, c`` (rotation: nonlinear, accel: exact)."""
+    n, r = 1201, np.random.default_rng(1)
+    dt = 0.005
+    tk = np.arange(n) * dt
+    w = np.c_[0.8 * np.sin(1.3 * tk), 0.6 * np.cos(0.7 * tk + 1), 0.5 * np.sin(2.1 * tk + 2)]
+    a = np.c_[np.sin(0.9 * tk), np.cos(1.7 * tk), 0.5 * np.sin(0.5 * tk)] + [0, 0, 9.81]
+    T0 = torch.float64
+    R, v, p = predict(torch.eye(3, dtype=T0), torch.zeros(3, dtype=T0), torch.zeros(3, dtype=T0),
+                      preintegrate(torch.as_tensor(w[:-1]), torch.as_tensor(a[:-1]),
+                                   torch.full((n - 1,), dt, dtype=T0)))
+    A_g = np.eye(3) + 0.01 * r.normal(size=(3, 3))
+    c_g = np.array([0.003, -0.02, 0.07])
+    A_a = np.eye(3) + 0.02 * r.normal(size=(3, 3))
+    c_a = np.array([0.1, -0.2, 0.05])
+    u = np.c_[(w - c_g) @ np.linalg.inv(A_g).T, (a - c_a) @ np.linalg.inv(A_a).T]
+    t_ns = (np.arange(n) * 5_000_000).astype(np.int64)
+    q = TrainSeq("planted", t_ns, u, np.zeros((n, 12)), np.full(n - 1, dt), R.numpy(),
+                 v.numpy(), p.numpy(), np.zeros(6), True)
+    model = ImuModel(ModelConfig())
+    fit_linear(model, "gyro", make_chunks([q], 400, 400, T0), 400)
+    lin = model.linear
+    np.testing.assert_allclose(lin.A_g.detach().numpy(), A_g, atol=1e-7)
+    np.testing.assert_allclose(lin.c_g.detach().numpy(), c_g, atol=1e-8)
+    fit_linear(model, "accel", make_chunks([q], 160, 16, T0), 16)
+    np.testing.assert_allclose(lin.A_a.detach().numpy(), A_a, atol=1e-7)
+    np.testing.assert_allclose(lin.c_a.detach().numpy(), c_a, atol=1e-6)

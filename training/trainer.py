@@ -1,15 +1,29 @@
 """Three-stage training (gyro ODE, accel ODE, uncertainty) with exact resume.
 
-Truncated backprop: each sequence is cut into chunks of ``chunk_windows * N``
-samples. At the start of every epoch the current ODE is rolled along each whole
-sequence from its b0 (numpy path of the estimators, no gradient); a chunk starts
-from that rolled bias, is rolled again in torch *with* gradient, and is cut into
-N-sample windows, each starting from the GT state. So training sees the same bias
-an estimator gets by rolling the ODE sample by sample, and the gradient only
-spans one chunk. The Linear baseline is fitted on the same batches and losses.
+Truncated backprop: each sequence is cut into chunks. At the start of every epoch
+the current ODE is rolled along each whole sequence from its b0 (numpy path of
+the estimators, no gradient); a chunk starts from that rolled bias, is rolled
+again in torch *with* gradient, and is cut into N-sample windows, each starting
+from the GT state. So training sees the bias an estimator gets by rolling the
+ODE sample by sample, and the gradient spans one chunk.
+
+Stage-1 horizon (a deviation from the paper's N = 16 for the CPU preset): a gyro
+bias error ``d`` shows in a window as ``e_R ~ d t``, so in 80 ms a 1e-3 rad/s
+error is 8e-5 rad, below the ground truth's orientation noise, and a drifting
+rate (1e-4 rad/s^2) costs nothing there although it ruins a 100 s rollout. The
+cpu-quick preset supervises rotation over ``gyro_window`` = 5 s windows instead
+(one window per chunk), where the same errors are 50x larger than in 80 ms and
+a drift of the rate is seen as ``1/2 f t^2``. The epoch-level re-roll closes the
+loop over whole sequences: a field that drifts moves later chunks' start bias
+away, and their loss then pushes it back.
+
+The Linear baseline is not trained by Adam (its steps on ``A`` were driven by
+the ground truth's noise): at the end of each of stages 1-2 it is fitted by
+Gauss-Newton least squares (:func:`fit_linear`) on that stage's windows and
+residuals, which depends on the data only, so resume needs no state for it.
 
 Resume is exact: shuffles come from a generator seeded by (seed, stage, epoch),
-and the checkpoint after every epoch holds the model, all optimizer states and
+and the checkpoint after every epoch holds the model, the optimizer state and
 the stage/epoch counters.
 """
 
@@ -35,8 +49,8 @@ CHECKPOINT = "checkpoint.pt"
 @dataclass(frozen=True)
 class Preset:
     width: int
-    window: int           # N, stages 1-2
-    batch: int            # windows per step, stages 1-2
+    window: int           # N, stage 2
+    batch: int            # windows per step, stage 2
     lr: float
     epochs: int           # stages 1-2
     lambda_g: float
@@ -46,19 +60,26 @@ class Preset:
     noise_lr: float
     noise_epochs: int
     noise_hidden: int
-    chunk_windows: int    # windows per truncated-backprop chunk
+    chunk_windows: int    # windows per truncated-backprop chunk, stage 2
     dtype: str
+    gyro_window: int      # N, stage 1 (samples)
+    gyro_batch: int       # windows per step, stage 1
+    rate_scale: tuple[float, float]  # ModelConfig.rate_scale: rad/s^2, m/s^3 per unit MLP output
 
+
+RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
 
 PRESETS = {
     "paper": Preset(width=512, window=16, batch=1000, lr=5e-3, epochs=1600, lambda_g=1e-10,
                     lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-3,
-                    noise_epochs=500, noise_hidden=64, chunk_windows=10, dtype="float32"),
-    # Smaller batches for more steps per epoch; a larger stage-3 rate because the
-    # log-densities must move by several units from the datasheet start.
-    "cpu-quick": Preset(width=32, window=16, batch=200, lr=5e-3, epochs=10, lambda_g=1e-10,
+                    noise_epochs=500, noise_hidden=64, chunk_windows=10, dtype="float32",
+                    gyro_window=16, gyro_batch=1000, rate_scale=RATE_SCALE),
+    # Smaller batches for more steps per epoch; 5 s stage-1 windows (module doc); a
+    # larger stage-3 rate because the log-densities move by units from the datasheet.
+    "cpu-quick": Preset(width=32, window=16, batch=200, lr=5e-3, epochs=8, lambda_g=1e-10,
                         lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-2,
-                        noise_epochs=5, noise_hidden=16, chunk_windows=10, dtype="float64"),
+                        noise_epochs=5, noise_hidden=16, chunk_windows=10, dtype="float64",
+                        gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE),
 }
 
 
@@ -115,34 +136,36 @@ def new_model(seqs: list[TrainSeq], preset: Preset, noise: ImuNoise, dataset: st
     mean, std = input_stats(seqs)
     lp = np.log(np.r_[np.full(3, noise.gyro_noise ** 2), np.full(3, noise.accel_noise ** 2)])
     cfg = ModelConfig(dataset=dataset, width=preset.width, in_mean=mean, in_std=std,
-                      noise_window=16, noise_hidden=preset.noise_hidden,
+                      rate_scale=preset.rate_scale, noise_window=16, noise_hidden=preset.noise_hidden,
                       noise_log_psd0=lp.tolist(), dtype=preset.dtype)
     return ImuModel(cfg)
+
+
+def stage_shape(stage: str, preset: Preset) -> tuple[int, int, int, int]:
+    """``(N, chunk length L, chunks per step, epochs)`` of ``stage``."""
+    if stage == "noise":
+        return preset.noise_window, preset.noise_window, preset.noise_batch, preset.noise_epochs
+    n, batch = (preset.gyro_window, preset.gyro_batch) if stage == "gyro" else (preset.window, preset.batch)
+    w = max(preset.chunk_windows * preset.window // n, 1)
+    return n, n * w, max(batch // w, 1), preset.epochs
 
 
 def _optimizers(model: ImuModel, stage: str, preset: Preset) -> dict[str, torch.optim.Optimizer]:
     for p in model.parameters():
         p.requires_grad_(False)
-    lin = model.linear
-    groups = {"gyro": {"ode": list(model.bias.f_g.parameters()), "linear": [lin.A_g, lin.c_g]},
-              "accel": {"ode": list(model.bias.f_a.parameters()), "linear": [lin.A_a, lin.c_a]},
-              "noise": {"noise": list(model.noise.parameters())}}[stage]
-    lr = preset.noise_lr if stage == "noise" else preset.lr
-    out = {}
-    for name, params in groups.items():
-        for p in params:
-            p.requires_grad_(True)
-        # The linear calibration's A starts at identity: steps of lr would be 0.5 % scale errors.
-        out[name] = torch.optim.Adam(params, lr=lr if name != "linear" else lr * 0.2)
-    return out
+    name, params = {"gyro": ("ode", list(model.bias.f_g.parameters())),
+                    "accel": ("ode", list(model.bias.f_a.parameters())),
+                    "noise": ("noise", list(model.noise.parameters()))}[stage]
+    for p in params:
+        p.requires_grad_(True)
+    return {name: torch.optim.Adam(params, lr=preset.noise_lr if stage == "noise" else preset.lr)}
 
 
 def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: torch.Tensor,
                 b_start: torch.Tensor, seqs_u: list[torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Losses of one batch of chunks ``idx``: 'ode'/'linear' (stages 1-2) or 'noise'."""
-    n = preset.noise_window if stage == "noise" else preset.window
+    """Loss of one batch of chunks ``idx``: 'ode' (stages 1-2) or 'noise'."""
+    n = stage_shape(stage, preset)[0]
     u, s, dt = ch.u[idx], ch.s[idx], ch.dt[idx]
-    R, v, p = ch.R[idx], ch.v[idx], ch.p[idx]
     W = u.shape[1] // n
     valid = ch.valid.view(-1, W)[idx].reshape(-1)
     if stage == "noise":
@@ -153,24 +176,57 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
                             for j, kk in zip(ch.seq[idx.numpy()], k)])
         log_psd = model.noise.encode(wins.reshape(-1, *wins.shape[2:])).view(*u.shape[:2], 6)
         e_R, e_v, e_p, var = losses.window_residuals(u[..., :3] - b[..., :3], u[..., 3:] - b[..., 3:],
-                                                     dt, R, v, p, n, torch.exp(log_psd))
+                                                     dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
+                                                     torch.exp(log_psd))
         return {"noise": losses.masked_mean(losses.nll_loss(e_R, e_v, e_p, var), valid)}
     b, rates = model.bias.rollout(b_start, s, dt)
-    corr = model.linear(u)
-    out = {}
-    for name, (w, a) in {"ode": (u[..., :3] - b[..., :3], u[..., 3:] - b[..., 3:]),
-                         "linear": (corr[..., :3], corr[..., 3:])}.items():
-        e_R, e_v, e_p, _ = losses.window_residuals(w, a, dt, R, v, p, n)
-        if stage == "gyro":
-            loss = losses.masked_mean(losses.rotation_loss(e_R), valid)
-            if name == "ode":
-                loss = loss + preset.lambda_g * losses.curvature(rates[..., :3])
-        else:
-            loss = losses.masked_mean(losses.velocity_position_loss(e_v, e_p), valid)
-            if name == "ode":
-                loss = loss + preset.lambda_a * losses.curvature(rates[..., 3:])
-        out[name] = loss
-    return out
+    e_R, e_v, e_p, _ = losses.window_residuals(u[..., :3] - b[..., :3], u[..., 3:] - b[..., 3:],
+                                               dt, ch.R[idx], ch.v[idx], ch.p[idx], n)
+    per_window = (losses.rotation_loss(e_R) if stage == "gyro"
+                  else losses.velocity_position_loss(e_v, e_p))
+    loss = losses.masked_mean(per_window, valid)
+    lam, half = (preset.lambda_g, slice(0, 3)) if stage == "gyro" else (preset.lambda_a, slice(3, 6))
+    return {"ode": loss + lam * losses.curvature(rates[..., half])}
+
+
+def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
+               group: int = 16) -> None:
+    """Gauss-Newton least squares of the Linear ``A, c`` of ``stage`` ('gyro': rotation
+    residuals, 'accel': velocity/position residuals with the fitted gyro) on every
+    valid window of ``ch``; updates ``model.linear`` in place.
+
+    The accel residuals are linear in ``A_a, c_a``, so one step is exact there.
+    """
+    lin = model.linear
+    A, c = (lin.A_g, lin.c_g) if stage == "gyro" else (lin.A_a, lin.c_a)
+    W = ch.u.shape[1] // n
+    valid = ch.valid.view(-1, W)
+
+    def residuals(theta, idx):
+        u = ch.u[idx]
+        w = u[..., :3] @ lin.A_g.T + lin.c_g
+        a = u[..., 3:] @ lin.A_a.T + lin.c_a
+        corr = u[..., :3] if stage == "gyro" else u[..., 3:]
+        fit = corr @ theta[:9].view(3, 3).T + theta[9:]
+        w, a = (fit, a) if stage == "gyro" else (w, fit)
+        e_R, e_v, e_p, _ = losses.window_residuals(w, a, ch.dt[idx], ch.R[idx], ch.v[idx],
+                                                   ch.p[idx], n)
+        e = e_R if stage == "gyro" else torch.cat([e_v, e_p], -1)
+        r = (e * valid[idx].reshape(-1)[:, None, None]).reshape(-1)
+        return r, r  # (output, aux): jacfwd hands back the residuals with J
+
+    with torch.no_grad():
+        theta = torch.cat([A.reshape(-1), c]).clone()
+        for _ in range(1 if stage == "accel" else iters):
+            H = torch.zeros(12, 12, dtype=theta.dtype)
+            g = torch.zeros(12, dtype=theta.dtype)
+            for idx in torch.arange(len(ch.seq)).split(group):
+                J, r = torch.func.jacfwd(residuals, has_aux=True)(theta, idx)
+                H += J.T @ J
+                g += J.T @ r
+            theta = theta - torch.linalg.solve(H, g)
+        A.copy_(theta[:9].view(3, 3))
+        c.copy_(theta[9:])
 
 
 def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], preset: Preset,
@@ -205,10 +261,7 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
         stage = stages[si]
         if stage not in STAGES:
             raise ValueError(f"unknown stage {stage!r}; known: {STAGES}")
-        n = preset.noise_window if stage == "noise" else preset.window
-        L = n if stage == "noise" else n * preset.chunk_windows
-        per_batch = preset.noise_batch if stage == "noise" else max(preset.batch // preset.chunk_windows, 1)
-        epochs = preset.noise_epochs if stage == "noise" else preset.epochs
+        n, L, per_batch, epochs = stage_shape(stage, preset)
         ch = make_chunks(seqs, L, n, dtype)
         opts = _optimizers(model, stage, preset)
         if opt_state is not None:
@@ -243,6 +296,8 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
                                     for k, v in rec.items()))
             state["epoch"], state["done"] = epoch + 1, state["done"] + 1
             _checkpoint(ckpt_path, model, opts, state)
+        if stage != "noise":
+            fit_linear(model, stage, ch, n)
         state["stage"], state["epoch"] = si + 1, 0
         save_model(model, run_dir, {**meta, "trained": stages[:si + 1],
                                     "history": state["history"]})
