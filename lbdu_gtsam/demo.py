@@ -41,8 +41,9 @@ class DemoPlan:
 
 FULL = DemoPlan(train_seeds=(1, 2, 3), train_s=90.0, test_s=70.0, outage_start_s=30.0,
                 outage_s=10.0, epochs=None)
-QUICK = DemoPlan(train_seeds=(1, 2), train_s=40.0, test_s=40.0, outage_start_s=15.0,
-                 outage_s=10.0, epochs=2)
+# CI's smoke run of every step: one short training sequence, one epoch per stage.
+QUICK = DemoPlan(train_seeds=(1,), train_s=30.0, test_s=30.0, outage_start_s=10.0,
+                 outage_s=10.0, epochs=1)
 
 
 def _simulated(out: Path, plan: DemoPlan) -> tuple[list[Sequence], Sequence]:

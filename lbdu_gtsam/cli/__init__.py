@@ -19,7 +19,9 @@ COMMANDS = ["demo", "info", "convert", "eval", "simulate", "features", "train", 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lbdu", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="lbdu", description="Learned IMU bias dynamics and uncertainty for VIO: train the "
+        "models, run the MSCKF or the GTSAM smoother, evaluate. Start with `lbdu demo`.")
     sub = parser.add_subparsers(dest="command", required=True)
     for name in COMMANDS:
         importlib.import_module(f"lbdu_gtsam.cli.{name.replace('-', '_')}").add_parser(sub)

@@ -22,6 +22,7 @@ from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
 from lbdu_gtsam.msckf import update as upd
 from lbdu_gtsam.msckf.propagation import NB, integrate_nav, process_noise, transition
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
+from lbdu_gtsam.vision.motion import at_rest
 
 
 @dataclass(frozen=True)
@@ -36,9 +37,8 @@ class MsckfOptions:
     median is reported as a gap (it is still integrated). Zero-velocity update:
     when the median displacement of the features over ``zupt_frames`` frames is
     below ``max(zupt_disparity_px, 2 sigma_px)`` (over at least ``zupt_min_tracks``
-    tracks: pixel noise alone moves a static feature by ~1.7 sigma_px, while motion
-    accumulates over the frames), the camera is
-    taken to be at rest and ``v = 0`` is applied with std ``zupt_sigma_mps``; at
+    tracks: :func:`lbdu_gtsam.vision.motion.at_rest`, shared with the smoother),
+    the camera is taken to be at rest and ``v = 0`` is applied with std ``zupt_sigma_mps``; at
     rest the features have no parallax, so without it the filter would drift on
     the IMU alone (EuRoC starts with seconds standing still). ``store_cov`` keeps the
     full 15x15 IMU covariance per output in ``diagnostics['P_imu']`` (for NEES).
@@ -304,17 +304,20 @@ def _add_observations(tracks, offsets, fi: int, clone_id: int, whitener,
 
 
 def _at_rest(obs: dict, clone_id: int, fx: float, opts: MsckfOptions) -> bool:
-    """Median displacement (px) of the tracks seen now and ``zupt_frames`` frames ago is tiny."""
+    """:func:`~lbdu_gtsam.vision.motion.at_rest` on the tracks seen now and
+    ``zupt_frames`` frames ago (since their last update)."""
     past = clone_id - opts.zupt_frames
-    d = []
+    then, now = [], []
     for o in obs.values():
         if o[-1][0] != clone_id or o[0][0] > past:
             continue
-        then = next(x for x in o if x[0] >= past)
-        if then[0] == past:
-            d.append(np.hypot(o[-1][1] - then[1], o[-1][2] - then[2]))
-    limit = max(opts.zupt_disparity_px, 2.0 * opts.sigma_px)
-    return len(d) >= opts.zupt_min_tracks and float(np.median(d)) * fx < limit
+        x = next(x for x in o if x[0] >= past)
+        if x[0] == past:
+            then.append(x[1:3])
+            now.append(o[-1][1:3])
+    return at_rest(np.reshape(then, (-1, 2)), np.reshape(now, (-1, 2)), fx,
+                   sigma_px=opts.sigma_px, min_disparity_px=opts.zupt_disparity_px,
+                   min_tracks=opts.zupt_min_tracks)
 
 
 def _zero_velocity_update(state: MsckfState, var: float, diag: dict) -> None:

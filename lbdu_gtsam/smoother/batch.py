@@ -2,7 +2,8 @@
 
 The same keyframes and IMU factors as the fixed-lag smoother
 (:mod:`lbdu_gtsam.smoother.graph`) with priors on the first keyframe; vision is
-one smart factor per *whole* track (no window cuts it). Initial values
+one smart factor per *whole* track (no window cuts it), and the same rest factors
+(:func:`~lbdu_gtsam.smoother.graph.rest_factors`). Initial values
 (``batch_init``): ``"smoother"`` (default) runs the fixed-lag smoother first and
 starts from its smoothed trajectory; ``"imu"`` dead-reckons from the initial state.
 The IMU factors are preintegrated about the initial bias estimates; the learned
@@ -28,7 +29,7 @@ from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
 from lbdu_gtsam.smoother.fixed_lag import FixedLagVio, camera_for
 from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, implausible_state,
                                        keyframe_schedule, nav_from_state, prior_factors,
-                                       resolve_imu_factor)
+                                       resolve_imu_factor, rest_factors, rest_keyframes)
 
 BATCH_INITS = ("smoother", "imu")
 
@@ -66,8 +67,9 @@ def _initial_states(problem: EstimationProblem, opts: GraphOptions, mode: str, k
 
 def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t: np.ndarray,
                 frame_kf: np.ndarray, nav: list, bias: list
-                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
-    """The whole-run graph, its initial values and the number of smart factors."""
+                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int, int]:
+    """The whole-run graph, its initial values, the number of smart factors and
+    of keyframes at rest."""
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for f in prior_factors(0, nav[0], bias[0], opts):
         graph.add(f)
@@ -81,8 +83,12 @@ def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t:
                 graph.add(f)
     tracks, n_smart = problem.tracks, 0
     if tracks is None or not tracks.num_obs:
-        return graph, values, n_smart
+        return graph, values, n_smart, 0
     cam = camera_for(problem, opts)
+    at_rest = rest_keyframes(tracks, frame_kf, len(kf_t), cam.fx, opts)
+    for n in np.nonzero(at_rest)[0]:
+        for f in rest_factors(int(n), bool(at_rest[n - 1]), opts):
+            graph.add(f)
     kf_of_obs = frame_kf[tracks.obs_frame]
     keep = kf_of_obs >= 0
     order = np.lexsort((kf_of_obs[keep], tracks.obs_track[keep]))
@@ -94,7 +100,7 @@ def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t:
         if b - a >= opts.min_track_obs:
             graph.add(cam.smart(list(zip(kf[a:b].tolist(), xy[a:b]))))
             n_smart += 1
-    return graph, values, n_smart
+    return graph, values, n_smart, int(at_rest.sum())
 
 
 def _first_implausible(est: gtsam.Values, K: int, opts: GraphOptions) -> str | None:
@@ -124,7 +130,7 @@ def run_batch(problem: EstimationProblem) -> EstimatorResult:
     nav, bias, extra = _initial_states(problem, opts, mode, kf_t)
     t_init = time.perf_counter() - t_start
 
-    graph, values, n_smart = build_graph(problem, opts, mode, kf_t, frame_kf, nav, bias)
+    graph, values, n_smart, n_rest = build_graph(problem, opts, mode, kf_t, frame_kf, nav, bias)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(int(problem.options.get("batch_iterations", 50)))
     t_opt = time.perf_counter()
@@ -145,6 +151,7 @@ def run_batch(problem: EstimationProblem) -> EstimatorResult:
     b = np.stack([from_gtsam_bias(est.atConstantBias(B(n))) for n in range(K)])
     e0 = graph.error(values)
     trajectories, diag = {}, {"imu_factor": mode, "keyframes": K, "smart_factors": n_smart,
+                              "rest_keyframes": n_rest,
                               "batch_init": extra["batch_init"], "initial_error": e0,
                               "final_error": e0 if failed else lm.error(),
                               "iterations": lm.iterations(), "batch_failed": failed}

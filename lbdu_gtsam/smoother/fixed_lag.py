@@ -1,7 +1,8 @@
 """Fixed-lag VIO smoother: ``gtsam.IncrementalFixedLagSmoother`` (iSAM2, QR).
 
 One update per keyframe: the IMU factors to the previous keyframe, the new
-state's initial values (dead-reckoned), and the smart factors of the tracks this
+state's initial values (dead-reckoned), the rest factors when the keyframe is at
+rest (:func:`~lbdu_gtsam.smoother.graph.rest_factors`), and the smart factors of the tracks this
 keyframe observes (:mod:`lbdu_gtsam.smoother.vision`: grown segments are removed
 and re-added in the same update; a segment whose oldest keyframe leaves is
 marginalized with it). Keyframes, lag and the other settings:
@@ -36,7 +37,8 @@ from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
 from lbdu_gtsam.io.asl import require_calib
 from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, NormalizedCamera,
                                        implausible_state, keyframe_schedule, nav_from_state,
-                                       prior_factors, resolve_imu_factor)
+                                       prior_factors, resolve_imu_factor, rest_factors,
+                                       rest_keyframes)
 from lbdu_gtsam.smoother.vision import SmartTracks
 from lbdu_gtsam.types import seconds
 
@@ -70,14 +72,16 @@ class FixedLagVio:
         self.kf_t, self.frame_kf = keyframe_schedule(frames, problem.x0.t_ns, t_end, self.opts)
         self.kf_s = seconds(self.kf_t, seq.t0_ns)
         self.vision = None
+        K = len(self.kf_t)
+        self.at_rest = np.zeros(K, dtype=bool)
         if tracks is not None and tracks.num_obs:
             cam = camera_for(problem, self.opts)
             self.vision = SmartTracks(cam, self.opts)
             self.slices = tracks.frame_slices()
             self.kf_frame = {int(k): f for f, k in enumerate(self.frame_kf) if k >= 0}
+            self.at_rest = rest_keyframes(tracks, self.frame_kf, K, cam.fx, self.opts)
         self.pending_factors = gtsam.NonlinearFactorGraph()
         self.pending_values = gtsam.Values()
-        K = len(self.kf_t)
         self.nav: list[gtsam.NavState | None] = [None] * K      # filtered, as produced
         self.bias: list[gtsam.imuBias.ConstantBias | None] = [None] * K
         self.smoothed_nav: dict[int, gtsam.NavState] = {}
@@ -85,7 +89,8 @@ class FixedLagVio:
         self.cov = np.full((K, 15), np.nan)
         self.diag = {"imu_factor": self.mode, "lag_s": self.opts.lag_s, "keyframes": K,
                      "keyframe_every": self.opts.keyframe_every, "resets": 0,
-                     "reset_reasons": [], "dead_reckoned_keyframes": []}
+                     "reset_reasons": [], "dead_reckoned_keyframes": [],
+                     "rest_keyframes": int(self.at_rest.sum()), "no_motion_factors": 0}
         self.t_update = 0.0
         self.links: list[ImuLink] = []
 
@@ -143,6 +148,11 @@ class FixedLagVio:
         values.insert(B(n), bias)
         stamps = {k: float(self.kf_s[n]) for k in (X(n), V(n), B(n))}
         remove = self._vision(n, graph)
+        if self.at_rest[n]:
+            between = self.at_rest[n - 1] and n - 1 >= self.window_start
+            for f in rest_factors(n, between, self.opts):
+                graph.add(f)
+            self.diag["no_motion_factors"] += int(between and self.opts.zupt_between)
         graph.push_back(self.pending_factors)
         values.insert(self.pending_values)
         self.pending_factors, self.pending_values = gtsam.NonlinearFactorGraph(), gtsam.Values()
