@@ -1,0 +1,8 @@
+"""Residual diagnosis of an IMU model against ground truth (``lbdu diagnose``).
+
+Modules: :mod:`.residuals` (preintegration residuals and their input Jacobian),
+:mod:`.stats` (mean/trend, whiteness, consistency, spectrum), :mod:`.candidates`
+(the open catalogue of effects), :mod:`.regression` (HAC tests, Holm, forward
+selection), :mod:`.trace` (the stacked regression), :mod:`.calibration` (the fix
+applied to raw IMU), :mod:`.pipeline` (the loop), :mod:`.report` (files).
+"""

@@ -1,0 +1,270 @@
+"""The diagnosis loop: residuals, statistics, tracing, fix, before/after.
+
+1. Trace the residuals of the ``data`` sequences onto the candidate catalogue
+   (:func:`trace`, forward selection with Holm-corrected HAC tests).
+2. Fit the fix: the same tracing on the ``train`` sequences, or, without them,
+   on the first half of each data sequence; the accepted effects' joint estimates
+   become an :class:`ImuCalibration`.
+3. Evaluate on held-out data only (the data sequences when ``train`` is given,
+   else the second halves): open-loop AOE/APE over fixed horizons, before and
+   after the fix. In both cases the per-segment bias is re-estimated on the
+   evaluated data (it is a nuisance an estimator tracks online), so the numbers
+   compare the calibration alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from lbdu_gtsam.diagnose import stats
+from lbdu_gtsam.diagnose.calibration import ImuCalibration
+from lbdu_gtsam.diagnose.candidates import CANDIDATES
+from lbdu_gtsam.diagnose.regression import Selection, forward_select, nested_tests
+from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, window_residuals,
+                                           window_starts)
+from lbdu_gtsam.diagnose.trace import (TraceProblem, default_candidates, segment_biases,
+                                       seq_windows, stack)
+from lbdu_gtsam.types import Sequence
+
+ModelFactory = Callable[[Sequence], InputModel]
+
+
+def raw_model(seq: Sequence) -> InputModel:
+    return RawInputs(seq.noise)
+
+
+@dataclass(frozen=True)
+class Options:
+    """``trace_window_s``: window of the regression; ``segment_s``: bias nuisance
+    segment; ``alpha``: family-wise level (Holm); ``stat_windows_s``: windows of the
+    residual statistics; ``horizons_s``: open-loop evaluation horizons."""
+
+    trace_window_s: float = 1.0
+    segment_s: float = 20.0
+    alpha: float = 0.01
+    max_effects: int = 3
+    stat_windows_s: tuple[float, ...] = (0.1, 0.5, 1.0, 2.0, 5.0)
+    horizons_s: tuple[float, ...] = (1.0, 5.0)
+    candidates: tuple[str, ...] | None = None
+
+
+def _steps(seq: Sequence, window_s: float) -> int:
+    return max(2, int(round(window_s * seq.imu.rate_hz)))
+
+
+def with_imu(seq: Sequence, calib: ImuCalibration | None, span: tuple[int, int] | None = None
+             ) -> Sequence:
+    """``seq`` restricted to the sample ``span`` and with ``calib`` applied."""
+    imu = seq.imu if span is None else seq.imu.slice(*span)
+    if calib is not None and calib.terms:
+        imu = calib.apply(imu)
+    return dataclasses.replace(seq, imu=imu)
+
+
+def trace(seqs: list[Sequence], opts: Options = Options(), model: ModelFactory = raw_model
+          ) -> tuple[TraceProblem, Selection]:
+    """Stacked tracing problem of ``seqs`` and its forward selection."""
+    cands = default_candidates(None if opts.candidates is None else list(opts.candidates))
+    wins = [seq_windows(s, model(s), _steps(s, opts.trace_window_s), opts.segment_s, cands)
+            for s in seqs]
+    problem = stack(wins, cands)
+    return problem, forward_select(problem.design, opts.alpha, opts.max_effects)
+
+
+def calibration_of(sel: Selection) -> ImuCalibration:
+    return ImuCalibration([(t.name, np.asarray(t.theta)) for t in sel.accepted])
+
+
+class SegmentBias:
+    """Per-segment bias of each traced sequence, fitted jointly with the accepted
+    effects on the trace windows; looked up by time for windows of any length."""
+
+    def __init__(self, problem: TraceProblem, sel: Selection, segment_s: float) -> None:
+        b, self.stderr = segment_biases(problem, [t.name for t in sel.accepted])
+        self.segment_s = segment_s
+        self._by_seq, k = {}, 0
+        for w in problem.windows:
+            n = int(w.segment.max()) + 1
+            self._by_seq[w.name] = (w.t0_s[0], b[k:k + n], self.stderr[k:k + n])
+            k += n
+
+    def at(self, name: str, t0_s: np.ndarray) -> np.ndarray:
+        """(W,6) bias of sequence ``name`` for windows starting at ``t0_s``."""
+        t_first, b, _ = self._by_seq[name]
+        i = np.clip(np.floor((t0_s - t_first) / self.segment_s).astype(int), 0, len(b) - 1)
+        return b[i]
+
+    def segments(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        return self._by_seq[name][1:]
+
+
+def _windows(seq: Sequence, window_s: float) -> tuple[np.ndarray, int]:
+    L = _steps(seq, window_s)
+    return window_starts(gt_at_imu(seq).ok, L), L
+
+
+def open_loop_errors(seq: Sequence, horizon_s: float, bias: SegmentBias,
+                     model: ModelFactory = raw_model) -> dict:
+    """RMS end-of-horizon errors of open-loop integration from the ground-truth state,
+    with the per-segment bias: ``aoe_deg`` (|e_R|), ``ape_m`` (|e_p|), ``n`` windows."""
+    m = model(seq)
+    starts, L = _windows(seq, horizon_s)
+    gt = gt_at_imu(seq)
+    t0 = (seq.imu.t_ns[starts] - seq.t0_ns) * 1e-9
+    wr = window_residuals(seq, gt, starts, L, m, bias=bias.at(seq.name, t0), with_cov=False)
+    return {"aoe_deg": float(np.degrees(np.sqrt(np.mean(np.sum(wr.r[:, :3] ** 2, 1))))),
+            "ape_m": float(np.sqrt(np.mean(np.sum(wr.r[:, 6:] ** 2, 1)))), "n": len(starts)}
+
+
+def _whiten(r: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Per-block whitening of (W,9) residuals by their (W,9,9) covariance's 3x3 blocks."""
+    z = np.empty_like(r)
+    for b in range(3):
+        s = slice(3 * b, 3 * b + 3)
+        Lc = np.linalg.cholesky(cov[:, s, s] + 1e-30 * np.eye(3))
+        z[:, s] = np.linalg.solve(Lc, r[:, s, None])[..., 0]
+    return z
+
+
+def residual_statistics(seqs: list[Sequence], window_s: float, bias: SegmentBias,
+                        model: ModelFactory = raw_model) -> dict:
+    """Mean/trend, whiteness, consistency and spectrum of end-of-window residuals after
+    the per-segment bias, pooled over ``seqs``; plus the bias-walk check (steps of the
+    segment biases against the claimed walk)."""
+    rs, zs, ts, ser, steps_g, steps_a = [], [], [], [], [], []
+    for i, seq in enumerate(seqs):
+        m = model(seq)
+        starts, L = _windows(seq, window_s)
+        t0 = (seq.imu.t_ns[starts] - seq.t0_ns) * 1e-9
+        wr = window_residuals(seq, gt_at_imu(seq), starts, L, m, bias=bias.at(seq.name, t0))
+        b_seg, se_seg = bias.segments(seq.name)
+        segment_s = bias.segment_s
+        rs.append(wr.r), zs.append(_whiten(wr.r, wr.cov)), ts.append(wr.t0_s)
+        ser.append(np.full(len(starts), i))
+        # Adjacent segment means of a random walk differ with variance 2 T q / 3.
+        walk = np.r_[np.full(3, seq.noise.gyro_walk ** 2), np.full(3, seq.noise.accel_walk ** 2)]
+        if len(b_seg) > 1:
+            var = 2.0 * segment_s * walk / 3.0 + se_seg[1:] ** 2 + se_seg[:-1] ** 2
+            z = np.diff(b_seg, axis=0) / np.sqrt(var)
+            steps_g.append(z[:, :3]), steps_a.append(z[:, 3:])
+    r, z, t, series = (np.concatenate(x) for x in (rs, zs, ts, ser))
+    rate = 1.0 / window_s
+    out: dict = {"window_s": window_s, "n_windows": len(r), "blocks": {}}
+    lags = max(1, min(10, len(r) // 5))
+    for b, name in enumerate(("R", "v", "p")):
+        s = slice(3 * b, 3 * b + 3)
+        cons = stats.consistency(z[:, s])
+        axes = []
+        for a in range(3):
+            mt = stats.mean_trend(t, r[:, 3 * b + a], series)
+            q, p_lb = stats.ljung_box(z[:, 3 * b + a], lags)
+            sp = stats.spectrum(z[:, 3 * b + a], rate)
+            axes.append({"mean": mt.mean, "mean_se": mt.mean_se, "mean_p": mt.mean_p,
+                         "slope_per_s": mt.slope, "slope_p": mt.slope_p,
+                         "ljung_box_q": q, "ljung_box_p": p_lb, "lags": lags,
+                         "spectrum_peak_hz": sp.peak_hz, "spectral_flatness": sp.flatness,
+                         "rms": float(np.sqrt(np.mean(r[:, 3 * b + a] ** 2)))})
+        out["blocks"][name] = {"chi2": cons.chi2, "dof": cons.dof, "chi2_per_dof": cons.ratio,
+                               "p": cons.p, "verdict": cons.verdict(), "axes": axes}
+    for key, st in (("gyro_walk", steps_g), ("accel_walk", steps_a)):
+        c = stats.consistency(np.concatenate(st)) if st else stats.Consistency(float("nan"), 0,
+                                                                                float("nan"))
+        out[key] = {"chi2": c.chi2, "dof": c.dof, "chi2_per_dof": c.ratio, "p": c.p,
+                    "verdict": c.verdict() if c.dof else "NOT TESTED (one segment)"}
+    return out
+
+
+def claims(st: dict) -> list[str]:
+    """Plain sentences on the model's noise and bias claims at one window length."""
+    def line(what: str, d: dict) -> str:
+        return (f"{what}: {d['verdict']} (chi2/dof = {d['chi2_per_dof']:.2f}, dof = {d['dof']}, "
+                f"p = {d['p']:.2g})")
+    return [line(f"gyro noise claim ({st['window_s']:g} s windows, e_R)", st["blocks"]["R"]),
+            line(f"accel noise claim ({st['window_s']:g} s windows, e_v)", st["blocks"]["v"]),
+            line("gyro bias-walk claim (segment-to-segment bias steps)", st["gyro_walk"]),
+            line("accel bias-walk claim (segment-to-segment bias steps)", st["accel_walk"])]
+
+
+def _effect_rows(tests, accepted: set[str]) -> list[dict]:
+    rows = []
+    for rank, t in enumerate(tests):
+        c = CANDIDATES[t.name]
+        rows.append({"rank": rank + 1, "name": t.name, "unit": c.unit,
+                     "axes": [{"axis": lab, "estimate": float(v), "stderr": float(e)}
+                              for lab, v, e in zip(c.labels, t.theta, t.stderr)],
+                     "f": t.f, "p_value": t.p, "p_holm": t.p_holm,
+                     "explained_variance": t.explained, "accepted": t.name in accepted})
+    return rows
+
+
+@dataclass
+class Diagnosis:
+    """Everything the report needs; ``json`` is ``diagnosis.json``."""
+
+    json: dict
+    calibration: ImuCalibration
+    problem: TraceProblem
+    selection: Selection
+
+
+def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
+             opts: Options = Options(), model: ModelFactory = raw_model,
+             model_name: str = "raw") -> Diagnosis:
+    """The whole loop (module docstring). ``data``/``train`` need ground truth."""
+    problem, sel = trace(data, opts, model)
+    accepted = {t.name for t in sel.accepted}
+    first = sel.tests[0] if sel.tests else []
+    if train:
+        fit_seqs, eval_seqs = train, data
+        split = "fit on --train sequences, evaluated on the --data sequences"
+    else:
+        halves = [(len(s.imu) // 2) for s in data]
+        fit_seqs = [with_imu(s, None, (0, h)) for s, h in zip(data, halves)]
+        eval_seqs = [with_imu(s, None, (h, len(s.imu))) for s, h in zip(data, halves)]
+        split = "fit on the first half of each --data sequence, evaluated on the second half"
+    fit_sel = trace(fit_seqs, opts, model)[1]
+    calib = calibration_of(fit_sel)
+    after_seqs = [with_imu(s, calib) for s in eval_seqs]
+    # Bias for the statistics: the nuisance only, so unexplained effects stay visible.
+    bias_data = SegmentBias(problem, Selection(), opts.segment_s)
+    no_effect = Options(**{**dataclasses.asdict(opts), "candidates": ()})
+    p_before = trace(eval_seqs, no_effect, model)[0]
+    p_after = trace(after_seqs, opts, model)[0]
+    bias_before = SegmentBias(p_before, Selection(), opts.segment_s)
+    bias_after = SegmentBias(p_after, Selection(), opts.segment_s)
+    before_after = []
+    for sb, sa in zip(eval_seqs, after_seqs):
+        for h in opts.horizons_s:
+            before_after.append({"sequence": sb.name, "horizon_s": h,
+                                 "before": open_loop_errors(sb, h, bias_before, model),
+                                 "after": open_loop_errors(sa, h, bias_after, model)})
+    st_before = [residual_statistics(data, w, bias_data, model) for w in opts.stat_windows_s]
+    st_trace = residual_statistics(data, opts.trace_window_s, bias_data, model)
+    # Residual structure left after the fix, at the trace window, on the held-out data.
+    after_tests = (nested_tests(p_after.design, p_after.design.nuisance,
+                                   list(p_after.design.columns)) if calib.terms else [])
+    doc = {
+        "data": [s.name for s in data], "train": [s.name for s in train] if train else [],
+        "model": model_name, "options": dataclasses.asdict(opts),
+        "method": {"rows": "e_R and e_p at window quarter points, per-window start-velocity "
+                           "error projected out",
+                   "nuisance": f"constant gyro+accel bias per {opts.segment_s:g} s segment",
+                   "test": "HAC (Newey-West over windows) Wald F per candidate, Holm-Bonferroni, "
+                           "forward selection", "alpha": opts.alpha},
+        "ranked_effects": _effect_rows(first, accepted),
+        "accepted": [t.name for t in sel.accepted],
+        "accepted_joint": _effect_rows(sel.accepted, accepted),
+        "fix": {"fitted_on": split, "fit_accepted": [t.name for t in fit_sel.accepted],
+                **calib.to_json()},
+        "before_after_open_loop": before_after,
+        "after_fix_remaining": _effect_rows(after_tests, set()),
+        "statistics": st_before,
+        "claims": claims(st_trace),
+        "vio": "not available: diagnose evaluates open-loop IMU integration only; VIO "
+               "innovations (MSCKF, smoother) are not wired in",
+    }
+    return Diagnosis(doc, calib, problem, sel)

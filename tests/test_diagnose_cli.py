@@ -1,0 +1,29 @@
+"""``lbdu diagnose`` refuses unusable input with one line and exit status 2."""
+
+import numpy as np
+
+from lbdu_gtsam.cli import main
+
+
+def write_imu_only(root):
+    imu = root / "seq" / "mav0" / "imu0"
+    imu.mkdir(parents=True)
+    t = 10**18 + np.arange(400) * 5_000_000
+    rows = [f"{k},0.0,0.0,0.0,0.0,0.0,9.81" for k in t]
+    (imu / "data.csv").write_text("#timestamp [ns],wx,wy,wz,ax,ay,az\n" + "\n".join(rows) + "\n")
+    return root / "seq"
+
+
+def test_sequence_without_ground_truth_is_a_one_line_error(tmp_path, capsys):
+    seq = write_imu_only(tmp_path)
+    assert main(["diagnose", "--data", str(seq), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert "ground truth" in err and str(seq) in err
+
+
+def test_learned_model_dir_is_refused_until_a_torch_binding_exists(tmp_path, capsys):
+    seq = write_imu_only(tmp_path)
+    assert main(["diagnose", "--data", str(seq), "--model", str(tmp_path),
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "raw model" in capsys.readouterr().err
