@@ -20,6 +20,7 @@ import yaml
 
 from lbdu_gtsam import se3
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.io.csv_table import read_text
 from lbdu_gtsam.types import CameraCalib, ImuNoise
 
 _DISTORTION = {"radial-tangential": "radtan", "radtan": "radtan",
@@ -40,12 +41,7 @@ _Loader.add_constructor("tag:yaml.org,2002:opencv-matrix",
 def read_yaml(path: str | Path) -> dict[str, Any]:
     """Parse a YAML mapping, tolerating a leading ``%YAML:1.0`` line."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise DataError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise DataError(path, f"cannot read as text ({e})") from None
+    text = read_text(path)
     # OpenCV writes "%YAML:1.0" (colon, not space); PyYAML refuses it as a directive.
     text = re.sub(r"\A%YAML[^\n]*\n", "\n", text)  # keeps the line numbers
     try:

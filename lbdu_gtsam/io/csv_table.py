@@ -33,14 +33,19 @@ class NumericTable:
         return len(self.t_ns)
 
 
-def _data_rows(path: Path) -> tuple[list[str], list[int], str | None]:
-    """Non-empty, non-comment lines and their line numbers; ``#`` lines are headers."""
+def read_text(path: Path) -> str:
+    """The file's text, or a :class:`DataError` naming it (missing, unreadable, not text)."""
     try:
-        text = path.read_text()
+        return path.read_text()
     except FileNotFoundError:
         raise DataError(path, "file not found") from None
     except (OSError, UnicodeDecodeError) as e:
         raise DataError(path, f"cannot read as text ({e.__class__.__name__}: {e})") from None
+
+
+def _data_rows(path: Path) -> tuple[list[str], list[int], str | None]:
+    """Non-empty, non-comment lines and their line numbers; ``#`` lines are headers."""
+    text = read_text(path)
     rows, lines, header = [], [], None
     for lineno, line in enumerate(text.splitlines(), 1):
         s = line.strip()
