@@ -12,7 +12,9 @@ in the body frame at ``i`` (gravity-free), and the error covariance of
 
     Sigma_{k+1} = A_k Sigma_k A_k^T + B_k Q_k B_k^T,   Q_k = diag(psd_k) / dt_k
 
-with ``psd_k`` (6,) continuous-time densities squared, gyro then accel.
+with ``psd_k`` (6,) continuous-time densities squared, gyro then accel, from
+``Sigma_0`` (zero, or ``cov0``: an error of the start state, which this recursion
+carries into every sample exactly as the residuals against it see it).
 
 GTSAM 4.3 (pip) is built with *tangent* preintegration: it integrates
 ``theta_{k+1} = theta_k + J_r(theta_k)^-1 w_k dt_k`` instead of the exact
@@ -49,10 +51,13 @@ class Preintegrated:
 
 
 def preintegrate(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
-                 noise_psd: torch.Tensor | None = None) -> Preintegrated:
+                 noise_psd: torch.Tensor | None = None,
+                 cov0: torch.Tensor | None = None) -> Preintegrated:
     """Preintegrate ``w``, ``a`` (..., N, 3) over ``dt`` (..., N) s (broadcast).
 
-    With ``noise_psd`` (..., N, 6) also propagate the 9x9 covariance.
+    With ``noise_psd`` (..., N, 6) also propagate the 9x9 covariance from ``cov0``
+    (..., 9, 9) (default zero). ``noise_psd`` may carry extra leading dims
+    (S, ..., N, 6): S covariances are then propagated along one set of increments.
     """
     batch = w.shape[:-2]
     n = w.shape[-2]
@@ -67,7 +72,10 @@ def preintegrate(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
     dRk = torch_so3.exp(phi)  # all steps at once; the recursion below is sequential
     if noise_psd is not None:
         Jr = torch_so3.right_jacobian(phi)
-        S = torch.zeros(*batch, 9, 9, dtype=w.dtype, device=w.device)
+        S = torch.zeros(*torch.broadcast_shapes(batch, noise_psd.shape[:-2]), 9, 9,
+                        dtype=w.dtype, device=w.device)
+        if cov0 is not None:
+            S = S + cov0
         covs = [S]
     for k in range(n):
         h = dt[..., k, None]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from lbdu_gtsam import so3
+from lbdu_gtsam import so3, torch_so3
 from lbdu_gtsam.io.asl import load_sequence
 from lbdu_gtsam.preintegration import predict, preintegrate
 from lbdu_gtsam.training import losses
@@ -14,7 +14,9 @@ from lbdu_gtsam.training.data import prepare
 from lbdu_gtsam.training.splits import split
 from lbdu_gtsam.models import ImuModel, ModelConfig
 from lbdu_gtsam.training.data import TrainSeq
-from lbdu_gtsam.training.trainer import PRESETS, fit_linear, make_chunks, stage_shape, train
+from lbdu_gtsam.model_dir import load_model, read_meta
+from lbdu_gtsam.training.trainer import (GT_LOG_VAR0, PRESETS, fit_linear, make_chunks, stage_shape,
+                                        train)
 
 torch.set_num_threads(1)
 T = torch.float64
@@ -59,6 +61,52 @@ def test_nll_gradient_reaches_noise_densities():
     assert (log_psd.grad.sum((0, 1)) < 0).all()
 
 
+def test_decoupled_nll_keeps_velocity_errors_out_of_gyro_noise():
+    """Accel offset only: e_R = 0, e_v, e_p large. The decoupled loss must give the gyro
+    densities the gradient of the rotation NLL alone, and the accel densities that of
+    the paper's full NLL; the full NLL would raise the gyro noise to explain e_v."""
+    w, a, dt, R, v, p = _synthetic()
+
+    def grads(loss_of):
+        log_psd = torch.full((2, 32, 6), -12.0, dtype=T, requires_grad=True)
+        e_R, e_v, e_p, var = losses.window_residuals(w, a + 0.2, dt, R, v, p, 16,
+                                                     losses.decoupled_psd(torch.exp(log_psd)))
+        loss_of(e_R, e_v, e_p, var).mean().backward()
+        return log_psd.grad.sum((0, 1))
+
+    dec = grads(losses.decoupled_nll_loss)
+    full = grads(lambda e_R, e_v, e_p, var: losses.nll_loss(e_R, e_v, e_p, var[0]))
+    rot = grads(lambda e_R, e_v, e_p, var: 0.5 * (e_R.pow(2) / var[0, ..., :3]
+                                                  + torch.log(var[0, ..., :3])).sum(-1).mean(-1))
+    torch.testing.assert_close(dec[:3], rot[:3])
+    torch.testing.assert_close(dec[3:], full[3:])
+    assert (dec[:3] > 0).all() and (full[:3] < 0).any()  # e_R = 0: only the full NLL inflates it
+
+
+def test_start_state_covariance_is_carried_as_the_residuals_see_it():
+    """``cov0`` of the GT start error [phi, v, p] propagates to J C0 J^T, J the exact
+    Jacobian of the window residuals w.r.t. a perturbation of the start state."""
+    w, a, dt, R, v, p = _synthetic(L=16)
+    sig2 = torch.tensor([1.0, 2.0, 3.0, 0.5, 1.5, 2.5, 0.7, 0.2, 1.1], dtype=T)
+
+    def residuals(d):
+        R0 = R[:, 0] @ torch_so3.exp(d[:3])
+        v0 = v[:, 0] + (R[:, 0] @ d[3:6, None])[..., 0]
+        p0 = p[:, 0] + (R[:, 0] @ d[6:, None])[..., 0]
+        e = losses.window_residuals(w, a, dt, torch.cat([R0[:, None], R[:, 1:]], 1),
+                                    torch.cat([v0[:, None], v[:, 1:]], 1),
+                                    torch.cat([p0[:, None], p[:, 1:]], 1), 16)[:3]
+        return torch.cat(e, -1)  # (2, 16, 9)
+
+    J = torch.func.jacfwd(residuals)(torch.zeros(9, dtype=T))  # (2, 16, 9, 9)
+    pre = preintegrate(w, a, dt, torch.zeros(2, 16, 6, dtype=T), torch.diag(sig2))
+    torch.testing.assert_close(pre.cov[:, 1:], J @ torch.diag(sig2) @ J.transpose(-1, -2))
+    # the floor adds the end-state error on the diagonal of every sample
+    glv = torch.log(sig2)
+    _, _, _, var = losses.window_residuals(w, a, dt, R, v, p, 16, torch.zeros(2, 16, 6, dtype=T), glv)
+    torch.testing.assert_close(var, torch.diagonal(pre.cov[:, 1:], dim1=-2, dim2=-1) + sig2)
+
+
 @pytest.fixture(scope="module")
 def tiny(euroc_root):
     seq = load_sequence(euroc_root / "V1_02_medium")
@@ -97,6 +145,20 @@ def test_resume_continues_exactly(tiny, tmp_path):
     for name in ("bias.f_g.out.weight", "bias.f_a.out.weight", "linear.c_g", "noise.d_g.2.weight"):
         assert not torch.equal(sa[name], fresh.state_dict()[name]), name
     assert (tmp_path / "a/config.json").is_file() and (tmp_path / "a/state_dict.pt").is_file()
+    # the GT floor is a training parameter: resumed exactly, reported, not in the IMU model
+    ca, cb = (torch.load(tmp_path / d / "checkpoint.pt", weights_only=True) for d in "ab")
+    assert torch.equal(ca["gt_log_var"], cb["gt_log_var"])
+    assert not torch.equal(ca["gt_log_var"], torch.tensor(GT_LOG_VAR0, dtype=T))
+    assert set(load_model(tmp_path / "a").state_dict()) == set(fresh.state_dict())
+    sigma = read_meta(tmp_path / "a")["gt_noise_sigma"]
+    np.testing.assert_allclose(np.r_[sigma["phi"], sigma["v"], sigma["p"]],
+                               np.exp(0.5 * ca["gt_log_var"].numpy()))
+    # noise stage alone on top of a trained model's bias stages
+    only = train(tiny, tmp_path / "d", **{**kw, "stages": ["noise"]}, init=tmp_path / "a")
+    so = only.state_dict()
+    for name in (k for k in sa if k.startswith(("bias.", "linear."))):
+        assert torch.equal(sa[name], so[name]), name
+    assert not torch.equal(so["noise.d_g.2.weight"], fresh.state_dict()["noise.d_g.2.weight"])
 
 
 def test_stage_shapes():

@@ -22,6 +22,12 @@ the ground truth's noise): at the end of each of stages 1-2 it is fitted by
 Gauss-Newton least squares (:func:`fit_linear`) on that stage's windows and
 residuals, which depends on the data only, so resume needs no state for it.
 
+Stage 3 fits the uncertainty net with the decoupled NLL and a learned
+ground-truth noise floor (deviations from the paper, :mod:`lbdu_gtsam.training.losses`).
+The floor is a training-only parameter: it lives in the checkpoint and in the
+model directory's ``meta.gt_noise_sigma``, never in the IMU model the estimators
+bind. The bias is frozen in stage 3, so its rollout is computed once there.
+
 Resume is exact: shuffles come from a generator seeded by (seed, stage, epoch),
 and the checkpoint after every epoch holds the model, the optimizer state and
 the stage/epoch counters.
@@ -68,6 +74,9 @@ class Preset:
 
 
 RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
+# Start of the GT floor's log-variances [phi, v, p]: mocap-grade errors of 1 mrad,
+# 1 cm/s, 1 mm; learned from there in stage 3.
+GT_LOG_VAR0 = tuple(2 * np.log(np.repeat([1e-3, 1e-2, 1e-3], 3)))
 
 PRESETS = {
     "paper": Preset(width=512, window=16, batch=1000, lr=5e-3, epochs=1600, lambda_g=1e-10,
@@ -75,10 +84,11 @@ PRESETS = {
                     noise_epochs=500, noise_hidden=64, chunk_windows=10, dtype="float32",
                     gyro_window=16, gyro_batch=1000, rate_scale=RATE_SCALE),
     # Smaller batches for more steps per epoch; 5 s stage-1 windows (module doc); a
-    # larger stage-3 rate because the log-densities move by units from the datasheet.
+    # larger stage-3 rate because the log-densities move by units from the datasheet,
+    # and 15 stage-3 epochs (~35 steps each on EuRoC: 5 had not converged).
     "cpu-quick": Preset(width=32, window=16, batch=200, lr=5e-3, epochs=8, lambda_g=1e-10,
                         lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-2,
-                        noise_epochs=5, noise_hidden=16, chunk_windows=10, dtype="float64",
+                        noise_epochs=15, noise_hidden=16, chunk_windows=10, dtype="float64",
                         gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE),
 }
 
@@ -150,25 +160,32 @@ def stage_shape(stage: str, preset: Preset) -> tuple[int, int, int, int]:
     return n, n * w, max(batch // w, 1), preset.epochs
 
 
-def _optimizers(model: ImuModel, stage: str, preset: Preset) -> dict[str, torch.optim.Optimizer]:
+def _optimizers(model: ImuModel, stage: str, preset: Preset,
+                gt_log_var: torch.Tensor | None = None) -> dict[str, torch.optim.Optimizer]:
+    """Adam on the parameters ``stage`` owns (stage 3: and the GT floor, if given)."""
     for p in model.parameters():
         p.requires_grad_(False)
     name, params = {"gyro": ("ode", list(model.bias.f_g.parameters())),
                     "accel": ("ode", list(model.bias.f_a.parameters())),
-                    "noise": ("noise", list(model.noise.parameters()))}[stage]
+                    "noise": ("noise", [*model.noise.parameters(),
+                                        *([gt_log_var] if gt_log_var is not None else [])])}[stage]
     for p in params:
         p.requires_grad_(True)
     return {name: torch.optim.Adam(params, lr=preset.noise_lr if stage == "noise" else preset.lr)}
 
 
 def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: torch.Tensor,
-                b_start: torch.Tensor, seqs_u: list[torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Loss of one batch of chunks ``idx``: 'ode' (stages 1-2) or 'noise'."""
+                b_start: torch.Tensor, seqs_u: list[torch.Tensor],
+                gt_log_var: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Loss of one batch of chunks ``idx``: 'ode' (stages 1-2) or 'noise' (GT floor
+    ``gt_log_var`` (9,), default :data:`GT_LOG_VAR0`)."""
     n = stage_shape(stage, preset)[0]
     u, s, dt = ch.u[idx], ch.s[idx], ch.dt[idx]
     W = u.shape[1] // n
     valid = ch.valid.view(-1, W)[idx].reshape(-1)
     if stage == "noise":
+        if gt_log_var is None:
+            gt_log_var = torch.tensor(GT_LOG_VAR0, dtype=u.dtype)
         with torch.no_grad():
             b, _ = model.bias.rollout(b_start, s, dt)
         k = torch.as_tensor(ch.k0[idx.numpy()])[:, None] + torch.arange(u.shape[1])
@@ -177,8 +194,9 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
         log_psd = model.noise.encode(wins.reshape(-1, *wins.shape[2:])).view(*u.shape[:2], 6)
         e_R, e_v, e_p, var = losses.window_residuals(u[..., :3] - b[..., :3], u[..., 3:] - b[..., 3:],
                                                      dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
-                                                     torch.exp(log_psd))
-        return {"noise": losses.masked_mean(losses.nll_loss(e_R, e_v, e_p, var), valid)}
+                                                     losses.decoupled_psd(torch.exp(log_psd)),
+                                                     gt_log_var)
+        return {"noise": losses.masked_mean(losses.decoupled_nll_loss(e_R, e_v, e_p, var), valid)}
     b, rates = model.bias.rollout(b_start, s, dt)
     e_R, e_v, e_p, _ = losses.window_residuals(u[..., :3] - b[..., :3], u[..., 3:] - b[..., 3:],
                                                dt, ch.R[idx], ch.v[idx], ch.p[idx], n)
@@ -232,11 +250,13 @@ def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
 def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], preset: Preset,
           noise: ImuNoise, dataset: str, seed: int = 0, resume: bool = False,
           progress: bool = True, stop_after_epochs: int | None = None,
-          meta: dict | None = None) -> ImuModel:
+          meta: dict | None = None, init: str | Path | None = None) -> ImuModel:
     """Train ``stages`` in order on ``seqs``; model directory and checkpoint in ``run_dir``.
 
     ``stop_after_epochs`` ends the run (checkpoint written) after that many epochs in
     total, as an interruption would; ``resume=True`` continues from the checkpoint.
+    ``init``: a model directory trained on the same sequences and preset whose bias ODE
+    and Linear weights start this run (e.g. to retrain only ``stages=['noise']``).
     """
     from tqdm import tqdm
 
@@ -245,43 +265,51 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     ckpt_path = run_dir / CHECKPOINT
     torch.manual_seed(seed)
     model = new_model(seqs, preset, noise, dataset)
+    dtype = model.cfg.torch_dtype
+    gt_log_var = torch.nn.Parameter(torch.tensor(GT_LOG_VAR0, dtype=dtype))
+    if init is not None:
+        _load_bias_stages(model, Path(init))
     state = {"stage": 0, "epoch": 0, "done": 0, "history": []}
     opt_state = None
     if resume and ckpt_path.is_file():
         ck = torch.load(ckpt_path, weights_only=True)
         model.load_state_dict(ck["model"])
+        if "gt_log_var" in ck:  # checkpoints before the floor start it at GT_LOG_VAR0
+            with torch.no_grad():
+                gt_log_var.copy_(ck["gt_log_var"])
         state = {k: ck[k] for k in ("stage", "epoch", "done", "history")}
         opt_state = ck["optim"]
-    dtype = model.cfg.torch_dtype
     seqs_u = [torch.as_tensor(q.u, dtype=dtype) for q in seqs]
     meta = {"preset": asdict(preset), "seed": seed, "stages": stages,
             "sequences": [q.name for q in seqs], "b0_rule": "training.data.initial_bias",
-            **(meta or {})}
+            **({"init": str(init)} if init is not None else {}), **(meta or {})}
     for si in range(state["stage"], len(stages)):
         stage = stages[si]
         if stage not in STAGES:
             raise ValueError(f"unknown stage {stage!r}; known: {STAGES}")
         n, L, per_batch, epochs = stage_shape(stage, preset)
         ch = make_chunks(seqs, L, n, dtype)
-        opts = _optimizers(model, stage, preset)
+        opts = _optimizers(model, stage, preset, gt_log_var)
         if opt_state is not None:
             for k, o in opts.items():
                 if k in opt_state:
                     o.load_state_dict(opt_state[k])
             opt_state = None
+        b_start = None
         for epoch in range(state["epoch"], epochs):
             if stop_after_epochs is not None and state["done"] >= stop_after_epochs:
                 return model
-            traj = rolled_bias(model, seqs)
-            b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
-                                      dtype=dtype)
+            if b_start is None or stage != "noise":
+                traj = rolled_bias(model, seqs)
+                b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
+                                          dtype=dtype)
             g = torch.Generator().manual_seed(seed * 1_000_003 + si * 10_007 + epoch)
             perm = torch.randperm(len(ch.seq), generator=g)
             sums: dict[str, float] = {}
             bar = tqdm(perm.split(per_batch), desc=f"{stage} {epoch + 1}/{epochs}",
                        disable=not progress, leave=False)
             for idx in bar:
-                ls = _stage_step(model, stage, preset, ch, idx, b_start[idx], seqs_u)
+                ls = _stage_step(model, stage, preset, ch, idx, b_start[idx], seqs_u, gt_log_var)
                 for k, o in opts.items():
                     o.zero_grad()
                     ls[k].backward()
@@ -295,18 +323,36 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
                 tqdm.write(" ".join(f"{k}={v:.4e}" if isinstance(v, float) else f"{k}={v}"
                                     for k, v in rec.items()))
             state["epoch"], state["done"] = epoch + 1, state["done"] + 1
-            _checkpoint(ckpt_path, model, opts, state)
+            _checkpoint(ckpt_path, model, opts, state, gt_log_var)
         if stage != "noise":
             fit_linear(model, stage, ch, n)
         state["stage"], state["epoch"] = si + 1, 0
+        floor = {"gt_noise_sigma": dict(zip(("phi", "v", "p"), torch.exp(0.5 * gt_log_var.detach())
+                                            .view(3, 3).tolist()))} if "noise" in stages[:si + 1] else {}
         save_model(model, run_dir, {**meta, "trained": stages[:si + 1],
-                                    "history": state["history"]})
-        _checkpoint(ckpt_path, model, {}, state)
+                                    "history": state["history"], **floor})
+        _checkpoint(ckpt_path, model, {}, state, gt_log_var)
     return model
 
 
-def _checkpoint(path: Path, model: ImuModel, opts: dict, state: dict) -> None:
+def _load_bias_stages(model: ImuModel, init: Path) -> None:
+    """Copy the bias ODE and Linear weights of model directory ``init`` into ``model``."""
+    from lbdu_gtsam.errors import DataError
+    from lbdu_gtsam.model_dir import load_model
+
+    src = load_model(init)
+    for name in ("bias", "linear"):
+        theirs, ours = getattr(src, name).state_dict(), getattr(model, name).state_dict()
+        if any(theirs[k].shape != ours[k].shape or
+               (k in ("in_mean", "in_std") and not torch.allclose(theirs[k], ours[k]))
+               for k in ours):
+            raise DataError(init, f"{name} weights do not fit this run (other preset or sequences)")
+        getattr(model, name).load_state_dict(theirs)
+
+
+def _checkpoint(path: Path, model: ImuModel, opts: dict, state: dict,
+                gt_log_var: torch.Tensor) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "optim": {k: o.state_dict() for k, o in opts.items()},
-                **state}, tmp)
+                "gt_log_var": gt_log_var.detach(), **state}, tmp)
     tmp.replace(path)

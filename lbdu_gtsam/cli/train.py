@@ -15,6 +15,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="cpu-quick", choices=["cpu-quick", "paper"])
     p.add_argument("--out", required=True, help="run directory (model directory + checkpoint)")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--init", default=None, metavar="MODEL_DIR",
+                   help="start from this model directory's bias ODE and Linear weights "
+                        "(same split and preset), e.g. with --stages noise")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.set_defaults(func=run)
@@ -49,6 +52,6 @@ def run(args: argparse.Namespace) -> int:
     seqs = [load_sequence(p) for p in find_split(Path(args.data), args.dataset, "train")]
     train([prepare(s) for s in seqs], args.out, stages=stages, preset=PRESETS[args.preset],
           noise=seqs[0].noise, dataset=args.dataset, seed=args.seed, resume=args.resume,
-          meta={"data": str(args.data)})
+          meta={"data": str(args.data)}, init=args.init)
     print(f"model directory: {args.out}")
     return 0
