@@ -3,7 +3,8 @@
 Decisions (no bias labels are used; GT bias columns serve evaluation only):
 
 - **Initial bias b0** of a sequence, at its first IMU sample (:func:`initial_bias`):
-  EuRoC starts at rest, so ``b0_g`` = mean gyro of the first ``REST_S`` = 1 s;
+  EuRoC (and the simulator) start at rest, so ``b0_g`` = mean gyro of the first
+  ``REST_S`` = 1 s;
   TUM-VI starts in motion, so ``b0_g = 0``. ``b0_a = 0`` everywhere: the static
   accel estimate needs the attitude at rest, and EuRoC's ground truth starts
   1-2.4 s after the IMU, when MH_03/MH_04 already move. b0 is *not* a learned
@@ -29,6 +30,8 @@ from lbdu_gtsam.imu_model import imu_inputs
 from lbdu_gtsam.types import Sequence, seconds
 
 REST_S = 1.0
+# Datasets whose sequences start at rest (the simulator's runs stand still for 2-2.5 s).
+STARTS_AT_REST = ("euroc", "sim")
 VEL_HALF_S = 0.025
 
 
@@ -51,7 +54,7 @@ class TrainSeq:
 def initial_bias(seq: Sequence) -> np.ndarray:
     """b0 (6,) at the first IMU sample, by the rule in the module docstring."""
     b0 = np.zeros(6)
-    if seq.dataset == "euroc":
+    if seq.dataset in STARTS_AT_REST:
         rest = seconds(seq.imu.t_ns, seq.t0_ns) < REST_S
         b0[:3] = seq.imu.gyro_radps[rest].mean(0)
     return b0

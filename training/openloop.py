@@ -20,7 +20,7 @@ import numpy as np
 
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.imu_model import LearnedBiasDynamics
-from lbdu_gtsam.training.data import gt_at_imu, initial_bias
+from lbdu_gtsam.training.data import STARTS_AT_REST, gt_at_imu, initial_bias
 from lbdu_gtsam.types import Sequence, seconds
 
 MODES = ("raw", "raw-static", "linear", "learned")
@@ -34,8 +34,9 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
     if mode == "raw":
         return w, a
     if mode == "raw-static":
-        if seq.dataset != "euroc":
-            raise DataError(seq.path, "raw-static needs a sequence that starts at rest (EuRoC); "
+        if seq.dataset not in STARTS_AT_REST:
+            raise DataError(seq.path, "raw-static needs a sequence that starts at rest (EuRoC, "
+                            "simulated); "
                             f"this one is {seq.dataset!r}")
         b0 = initial_bias(seq)
         return w - b0[:3], a - b0[3:]
