@@ -63,14 +63,17 @@ def plot_drift_boxplot(results: Mapping[str, Sequence[DriftResult]] | Sequence[D
     runs = dict(results) if isinstance(results, Mapping) else {"estimate": list(results)}
     if not runs:
         raise ValueError("no drift results to plot")
+    # Methods share the fractions of path length; their lengths in metres can differ a
+    # little (a smoother reports keyframes only, so its ground-truth path is sampled coarser).
+    fractions = [r.fraction for r in next(iter(runs.values()))]
     lengths = [r.length_m for r in next(iter(runs.values()))]
     n_methods = len(runs)
     width = 0.8 / n_methods
     fig = Figure(figsize=(1.6 + 1.4 * len(lengths) * max(1, n_methods / 2), 3.6))
     ax = fig.add_subplot()
     for m, (name, res) in enumerate(runs.items()):
-        if [r.length_m for r in res] != lengths:
-            raise ValueError(f"method {name!r} was evaluated at other lengths than the first")
+        if [r.fraction for r in res] != fractions:
+            raise ValueError(f"method {name!r} was evaluated at other fractions than the first")
         pos = np.arange(len(res)) + (m - (n_methods - 1) / 2) * width
         # An empty segment list (path too short) gets an empty box, not a crash.
         data = [r.drift_pct if len(r.drift_pct) else [np.nan] for r in res]
@@ -81,8 +84,9 @@ def plot_drift_boxplot(results: Mapping[str, Sequence[DriftResult]] | Sequence[D
         for box in bp["boxes"]:
             box.set(facecolor=color, alpha=0.6)
         ax.plot([], [], color=color, lw=6, alpha=0.6, label=name)
-    ax.set_xticks(np.arange(len(lengths)), [f"{d:.1f}" for d in lengths])
-    ax.set_xlabel("sub-trajectory length (m)")
+    ax.set_xticks(np.arange(len(lengths)),
+                  [f"{100 * f:g} %\n{d:.1f} m" for f, d in zip(fractions, lengths)])
+    ax.set_xlabel("sub-trajectory length (% of the path; m for the first method)")
     ax.set_ylabel("relative translation drift (%)")
     ax.grid(axis="y", alpha=0.3)
     if n_methods > 1:

@@ -236,8 +236,11 @@ def test_drift_boxplot_writes_an_image(tmp_path):
     out = plot_drift_boxplot({"a": res, "b": res}, tmp_path / "drift.png", title="test")
     img = matplotlib.image.imread(out)
     assert img.shape[0] > 100 and img.shape[1] > 100
-    with pytest.raises(ValueError, match="other lengths"):
+    with pytest.raises(ValueError, match="other fractions"):
         plot_drift_boxplot({"a": res, "b": res[:2]}, tmp_path / "x.png")
+    # Same fractions, slightly different metres (a keyframe-rate estimate): plotted.
+    res_b = relative_drift(p[::4], R[::4], p[::4], R[::4])
+    assert plot_drift_boxplot({"a": res, "b": res_b}, tmp_path / "y.png").is_file()
 
 
 def test_non_finite_estimate_is_a_clear_error_not_an_svd_failure() -> None:
