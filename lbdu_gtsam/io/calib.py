@@ -62,6 +62,14 @@ def _get(doc: dict, key: str, path: Path, what: str) -> Any:
     return doc[key]
 
 
+def _section(doc: dict, key: str, path: Path) -> dict:
+    """The mapping ``doc[key]`` (a Kalibr ``cam0:`` / ``imu0:`` block)."""
+    c = _get(doc, key, path, f"the '{key}' section")
+    if not isinstance(c, dict):
+        raise DataError(path, "expected a mapping", field=key)
+    return c
+
+
 def _floats(value: Any, n: int | None, path: Path, field: str, what: str) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64)
@@ -139,9 +147,7 @@ def read_kalibr_camchain(path: str | Path, cam: str = "cam0") -> CameraCalib:
     """Kalibr ``*camchain*.yaml`` (``T_cam_imu``) or OpenVINS form (``T_imu_cam``)."""
     path = Path(path)
     doc = read_yaml(path)
-    c = _get(doc, cam, path, f"a '{cam}' section")
-    if not isinstance(c, dict):
-        raise DataError(path, "expected a mapping", field=cam)
+    c = _section(doc, cam, path)
     if "T_cam_imu" in c:
         T_BC = se3.inverse(_matrix4(c["T_cam_imu"], path, f"{cam}.T_cam_imu"))
     elif "T_imu_cam" in c:
@@ -156,7 +162,4 @@ def read_kalibr_imu(path: str | Path, imu: str = "imu0") -> ImuNoise:
     """Kalibr ``*imu*.yaml``: the four noise densities of ``imu0``."""
     path = Path(path)
     doc = read_yaml(path)
-    section = _get(doc, imu, path, f"an '{imu}' section")
-    if not isinstance(section, dict):
-        raise DataError(path, "expected a mapping", field=imu)
-    return _noise(section, path)
+    return _noise(_section(doc, imu, path), path)
