@@ -1,10 +1,11 @@
 """Torch preintegration against GTSAM 4.3 on real EuRoC windows, and closed forms.
 
-GTSAM 4.3 (pip) integrates in tangent space (``theta += J_r^-1(theta) w dt``), so
-its deltas differ from the exact composition by a second-order discretization
-term; the tests check that difference is small *and* halves when the step halves
-(first-order convergence of the scheme difference), and check the exact
-composition to round-off against ``gtsam.NavState.retract``.
+``gtsam.PreintegratedImuMeasurementsManifold`` integrates with the same exact
+on-manifold recursion as the paper's eq. 11 (``NavState.update``), so deltas and
+the factor covariance must agree to round-off. The default pip class
+(``PreintegratedImuMeasurements``) is the tangent scheme
+(``theta += J_r^-1(theta) w dt``); against it the tests check that the scheme
+difference is small and halves when the step halves.
 """
 
 import numpy as np
@@ -33,12 +34,12 @@ def _window(imu, k0, n, split=1):
     return dts / split, ws - BIAS_G, as_ - BIAS_A
 
 
-def _gtsam_pim(dt, w, a):
+def _gtsam_pim(dt, w, a, cls=gtsam.PreintegratedImuMeasurements):
     p = gtsam.PreintegrationParams.MakeSharedU(9.81)
     p.setIntegrationCovariance(np.zeros((3, 3)))
     p.setGyroscopeCovariance(SIG_G ** 2 * np.eye(3))
     p.setAccelerometerCovariance(SIG_A ** 2 * np.eye(3))
-    pim = gtsam.PreintegratedImuMeasurements(p, gtsam.imuBias.ConstantBias(BIAS_A, BIAS_G))
+    pim = cls(p, gtsam.imuBias.ConstantBias(BIAS_A, BIAS_G))
     for h, wk, ak in zip(dt, w + BIAS_G, a + BIAS_A):
         pim.integrateMeasurement(ak, wk, h)
     return pim
@@ -65,8 +66,34 @@ def test_exact_composition_matches_navstate_retract(imu, k0, n):
     np.testing.assert_allclose(pre.dp[-1].numpy(), x.position(), atol=1e-12)
 
 
+# Sigma is [phi, v, p] in the start frame; GTSAM orders [rot, pos, vel].
+PERM = [0, 1, 2, 6, 7, 8, 3, 4, 5]
+
+
+def _residual_cov(pre):
+    """Our Sigma mapped to GTSAM's factor error: pos/vel expressed in the end frame j."""
+    dR, Z = pre.dR[-1].numpy(), np.zeros((3, 3))
+    T1 = np.block([[np.eye(3), Z, Z], [Z, dR.T, Z], [Z, Z, dR.T]])
+    return T1 @ pre.cov[-1].numpy()[np.ix_(PERM, PERM)] @ T1.T
+
+
+@pytest.mark.parametrize("k0,n", [(3000, 16), (3000, 200), (6000, 400), (9000, 300)])
+def test_deltas_and_covariance_match_gtsam_manifold_preintegration(imu, k0, n):
+    dt, w, a = _window(imu, k0, n)
+    pim = _gtsam_pim(dt, w, a, gtsam.PreintegratedImuMeasurementsManifold)
+    pre = _ours(dt, w, a)
+    np.testing.assert_allclose(pre.dR[-1].numpy(), pim.deltaRij().matrix(), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(pre.dv[-1].numpy(), pim.deltaVij(), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(pre.dp[-1].numpy(), pim.deltaPij(), rtol=0, atol=1e-9)
+    S, G = _residual_cov(pre), pim.residualCovariance()
+    assert np.abs(G - S).max() / np.abs(G).max() < 1e-6
+    # the frame change matters: the untransformed Sigma is not GTSAM's matrix
+    S_raw = pre.cov[-1].numpy()[np.ix_(PERM, PERM)]
+    assert n < 100 or np.abs(G - S_raw).max() / np.abs(G).max() > 1e-3
+
+
 @pytest.mark.parametrize("k0,n", [(3000, 200), (6000, 400), (9000, 300)])
-def test_deltas_and_covariance_match_gtsam(imu, k0, n):
+def test_deltas_and_covariance_against_gtsam_tangent_scheme(imu, k0, n):
     diffs = []
     for split in (1, 2):
         dt, w, a = _window(imu, k0, n, split)
@@ -76,13 +103,9 @@ def test_deltas_and_covariance_match_gtsam(imu, k0, n):
              np.abs(pim.deltaVij() - pre.dv[-1].numpy()).max(),
              np.abs(pim.deltaPij() - pre.dp[-1].numpy()).max()]
         assert max(d) < 3e-3, d  # measured up to 1.4e-3 (V1_02, 2 s, fast turns)
-        # Sigma is [phi, v, p] in the start frame; GTSAM orders [rot, pos, vel].
-        perm = [0, 1, 2, 6, 7, 8, 3, 4, 5]
-        S = pre.cov[-1].numpy()[np.ix_(perm, perm)]
+        S = pre.cov[-1].numpy()[np.ix_(PERM, PERM)]
         Z = np.zeros((3, 3))
-        # residualCovariance: the factor's error, pos/vel expressed in the end frame j.
-        T1 = np.block([[np.eye(3), Z, Z], [Z, dR.T, Z], [Z, Z, dR.T]])
-        r1 = np.abs(pim.residualCovariance() - T1 @ S @ T1.T).max() / np.abs(S).max()
+        r1 = np.abs(pim.residualCovariance() - _residual_cov(pre)).max() / np.abs(S).max()
         # preintMeasCov: covariance of the tangent vector theta = J_r(theta)^-1 dphi.
         Jinv = np.linalg.inv(so3.right_jacobian(pim.preintegrated()[:3]))
         T2 = np.block([[Jinv, Z, Z], [Z, np.eye(3), Z], [Z, Z, np.eye(3)]])
