@@ -179,6 +179,19 @@ class LearnedBiasDynamics:
         return out
 
 
+def ode_measurements(model: "ImuModel", imu: ImuSamples) -> ImuSamples:
+    """``imu`` as the learned bias sees it (:meth:`~lbdu_gtsam.models.ImuModel.ode_measurements`):
+    Linear-calibrated when the model was trained so, else ``imu`` itself."""
+    if model.cfg.ode_input == "raw":
+        return imu
+    import torch
+
+    u = torch.as_tensor(np.c_[imu.gyro_radps, imu.accel_mps2], dtype=model.cfg.torch_dtype)
+    with torch.no_grad():
+        c = model.ode_measurements(u).double().numpy()
+    return ImuSamples(imu.t_ns, c[:, :3], c[:, 3:])
+
+
 def learned_noise_psd(model: "ImuModel", imu: ImuSamples) -> np.ndarray:
     """(N, 6) per-sample densities squared from the uncertainty net, run once."""
     import torch
@@ -197,7 +210,8 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
     (datasheet ``noise_params``) or 'learned' (the uncertainty net). ``model`` is a
     model directory (``lbdu train``) or a loaded :class:`~lbdu_gtsam.models.ImuModel`;
     it may be None only for 'raw' + 'fixed'. The bias diffusion stays at the
-    datasheet value in every mode.
+    datasheet value in every mode. With the learned bias, the bound ``imu`` is
+    :func:`ode_measurements` (the ODE still reads the raw samples' spline).
     """
     if bias not in ("raw", "learned"):
         raise ValueError(f"bias must be 'raw' or 'learned', got {bias!r}")
@@ -212,4 +226,5 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
         model = load_model(model)
     dyn = LearnedBiasDynamics(model, imu) if bias == "learned" else RandomWalkBias()
     psd = learned_noise_psd(model, imu) if noise == "learned" else fixed_noise_psd(noise_params, len(imu))
-    return BoundImuModel(imu, dyn, psd, bias_walk_psd(noise_params))
+    meas = ode_measurements(model, imu) if bias == "learned" else imu
+    return BoundImuModel(meas, dyn, psd, bias_walk_psd(noise_params))

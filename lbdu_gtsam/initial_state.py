@@ -7,7 +7,8 @@
   the mean specific force (which points up at rest), yaw 0, position 0, velocity 0.
 
 Bias in both: the training rule ``training.data.initial_bias`` gives b0 at the
-first IMU sample (EuRoC: mean gyro at rest; TUM-VI: 0; accel 0), and the bound
+first IMU sample (EuRoC: mean gyro at rest; TUM-VI: 0; accel 0) of the bound
+model's measurements (calibrated where the model calibrates), and the bound
 model carries it to the start sample (``model.rollout``): constant for the random
 walk, the learned ODE otherwise, exactly as the model saw it in training.
 """
@@ -25,7 +26,7 @@ from lbdu_gtsam.types import Sequence, seconds
 
 
 def _bias_at(seq: Sequence, model: BoundImuModel, k: int) -> np.ndarray:
-    traj, _ = model.rollout(0, k, initial_bias(seq))
+    traj, _ = model.rollout(0, k, initial_bias(model.imu, seq.dataset))
     return traj[-1]
 
 

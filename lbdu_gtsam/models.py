@@ -20,6 +20,14 @@ causal spline slopes ``u'`` (:func:`lbdu_gtsam.spline.knot_slopes`), stacked as
   untrained model is the fixed-noise model.
 - :class:`LinearCalib`: ``w = A_g w~ + c_g``, ``a = A_a a~ + c_a`` (the paper's
   "Linear" baseline).
+
+What the bias is subtracted from (``ModelConfig.ode_input``): 'raw' (the paper:
+``w = w~ - b_g``) or 'linear' (``w = A_g w~ + c_g - b_g``, the default of
+``lbdu train``): the Linear calibration takes the scale and misalignment, which an
+additive, rate-limited bias field cannot represent (TUM-VI's open-loop gain is
+mostly that), and the ODE models what is left. :meth:`ImuModel.ode_measurements`
+is the one place that applies it; the estimators get it through
+:func:`lbdu_gtsam.imu_model.bind`.
 """
 
 from __future__ import annotations
@@ -29,6 +37,9 @@ from dataclasses import asdict, dataclass, field
 
 import torch
 from torch import nn
+
+
+ODE_INPUTS = ("raw", "linear")
 
 
 @dataclass
@@ -51,8 +62,11 @@ class ModelConfig:
     # ``dataset`` (euroc, tumvi), so the default untrained model is the fixed-noise one.
     noise_log_psd0: list[float] | None = None
     dtype: str = "float64"
+    ode_input: str = "raw"               # 'raw' or 'linear' (module doc); 'raw' reads old configs
 
     def __post_init__(self) -> None:
+        if self.ode_input not in ODE_INPUTS:
+            raise ValueError(f"ode_input must be one of {ODE_INPUTS}, got {self.ode_input!r}")
         if self.noise_log_psd0 is None:
             from lbdu_gtsam.types import EUROC_NOISE, TUMVI_NOISE
 
@@ -205,6 +219,10 @@ class ImuModel(nn.Module):
         self.noise = UncertaintyNet(cfg)
         self.linear = LinearCalib()
         self.to(cfg.torch_dtype)
+
+    def ode_measurements(self, u: torch.Tensor) -> torch.Tensor:
+        """The measurements (..., 6) the bias is subtracted from, for raw ``u`` (..., 6)."""
+        return self.linear(u) if self.cfg.ode_input == "linear" else u
 
 
 def bias_jacobian(ode: BiasODE, b: torch.Tensor, s: torch.Tensor) -> torch.Tensor:

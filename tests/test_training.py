@@ -13,7 +13,7 @@ from lbdu_gtsam.training import losses
 from lbdu_gtsam.training.data import prepare
 from lbdu_gtsam.training.splits import split
 from lbdu_gtsam.models import ImuModel, ModelConfig
-from lbdu_gtsam.training.data import TrainSeq
+from lbdu_gtsam.training.data import TrainSeq, initial_bias
 from lbdu_gtsam.model_dir import load_model, read_meta
 from lbdu_gtsam.training.trainer import (GT_LOG_VAR0, PRESETS, fit_linear, make_chunks, stage_shape,
                                         train)
@@ -117,8 +117,10 @@ def tiny(euroc_root):
 
 def test_initial_bias_rule_and_chunks(tiny, euroc_root):
     q = tiny[0]
-    np.testing.assert_allclose(q.b0[:3], q.u[:200, :3].mean(0))  # first 1 s at 200 Hz
-    assert np.all(q.b0[3:] == 0)
+    b0 = initial_bias(q.imu, q.dataset)
+    np.testing.assert_allclose(b0[:3], q.u[:200, :3].mean(0))  # first 1 s at 200 Hz
+    assert np.all(b0[3:] == 0)
+    assert np.all(initial_bias(q.imu, "tumvi") == 0)  # starts in motion: no static estimate
     ch = make_chunks(tiny, 160, 16, T)
     # GT covers samples >= 200; the first fully covered 16-window starts at 208, the last
     # at 800 + 144 (chunks start at 0, 160, .., 800; the one at 0 has none): 47 windows.
@@ -189,7 +191,7 @@ def test_fit_linear_recovers_planted_calibration():
     u = np.c_[(w - c_g) @ np.linalg.inv(A_g).T, (a - c_a) @ np.linalg.inv(A_a).T]
     t_ns = (np.arange(n) * 5_000_000).astype(np.int64)
     q = TrainSeq("planted", t_ns, u, np.zeros((n, 12)), np.full(n - 1, dt), R.numpy(),
-                 v.numpy(), p.numpy(), np.zeros(6), True)
+                 v.numpy(), p.numpy(), "sim", True)
     model = ImuModel(ModelConfig())
     fit_linear(model, "gyro", make_chunks([q], 400, 400, T0), 400)
     lin = model.linear
@@ -198,3 +200,45 @@ def test_fit_linear_recovers_planted_calibration():
     fit_linear(model, "accel", make_chunks([q], 160, 16, T0), 16)
     np.testing.assert_allclose(lin.A_a.detach().numpy(), A_a, atol=1e-7)
     np.testing.assert_allclose(lin.c_a.detach().numpy(), c_a, atol=1e-6)
+
+
+def test_linear_input_is_what_every_learned_path_subtracts_the_bias_from(tiny, tmp_path):
+    """ode_input='linear': with a zero ODE the learned correction is the Linear
+    calibration minus b0 of the *calibrated* gyro at rest, in training's rollout, in
+    open-loop integration and in the model the estimators bind."""
+    from lbdu_gtsam.imu_model import bind, ode_measurements
+    from lbdu_gtsam.model_dir import save_model
+    from lbdu_gtsam.training.openloop import corrected_imu
+    from lbdu_gtsam.training.trainer import new_model, rolled_bias
+    from lbdu_gtsam.types import EUROC_NOISE, ImuSamples
+
+    q = tiny[0]
+    model = new_model(tiny, PRESETS["cpu-quick"], EUROC_NOISE, "euroc", ode_input="linear")
+    with torch.no_grad():
+        model.linear.A_g.copy_(torch.eye(3, dtype=T) + 0.01 * torch.arange(9, dtype=T).view(3, 3))
+        model.linear.c_g.copy_(torch.tensor([0.01, -0.02, 0.03], dtype=T))
+        model.linear.A_a.copy_(1.02 * torch.eye(3, dtype=T))
+        model.linear.c_a.copy_(torch.tensor([0.1, 0.0, -0.1], dtype=T))
+    A_g, c_g = model.linear.A_g.detach().numpy(), model.linear.c_g.detach().numpy()
+    w_cal = q.u[:, :3] @ A_g.T + c_g
+    a_cal = 1.02 * q.u[:, 3:] + [0.1, 0.0, -0.1]
+    b0 = w_cal[:200].mean(0)  # first 1 s at rest, of the calibrated gyro
+    m = ode_measurements(model, q.imu)
+    np.testing.assert_allclose(m.gyro_radps, w_cal, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(m.accel_mps2, a_cal, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(rolled_bias(model, tiny)[0], np.tile(np.r_[b0, 0, 0, 0], (len(q.u), 1)),
+                               rtol=0, atol=1e-12)
+    seq = type("S", (), {"imu": q.imu, "dataset": "euroc", "path": "tiny"})()
+    w, a = corrected_imu(seq, "learned", model)
+    np.testing.assert_allclose(w, w_cal - b0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a, a_cal, rtol=0, atol=1e-12)
+    save_model(model, tmp_path / "m")
+    bound = bind(q.imu, tmp_path / "m", bias="learned", noise="fixed", noise_params=EUROC_NOISE)
+    np.testing.assert_allclose(bound.imu.gyro_radps, w_cal, rtol=0, atol=1e-12)
+    # the random-walk modes keep the raw samples; the paper's input keeps them too
+    imu = q.imu
+    raw = bind(imu, tmp_path / "m", bias="raw", noise="learned", noise_params=EUROC_NOISE)
+    assert raw.imu is imu
+    model.cfg.ode_input = "raw"
+    assert ode_measurements(model, imu) is imu
+    assert isinstance(m, ImuSamples)

@@ -9,7 +9,9 @@ Decisions (no bias labels are used; GT bias columns serve evaluation only):
   accel estimate needs the attitude at rest, and EuRoC's ground truth starts
   1-2.4 s after the IMU, when MH_03/MH_04 already move. b0 is *not* a learned
   per-sequence parameter: a test sequence has only this rule, so training uses
-  it too and the ODE must learn to carry the bias from there. The bias of every
+  it too and the ODE must learn to carry the bias from there. The rule applies to
+  the measurements the bias is subtracted from: with a Linear-calibrated model
+  (``ode_input='linear'``) the mean *calibrated* gyro at rest. The bias of every
   training window then comes from rolling the ODE along the whole sequence.
 - **Velocity** where the ground truth has none (EuRoC MH_03's TUM pose, TUM-VI
   mocap): central differences of the interpolated GT position over +-``VEL_HALF_S``
@@ -27,7 +29,7 @@ import numpy as np
 from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.imu_model import imu_inputs
-from lbdu_gtsam.types import Sequence, seconds
+from lbdu_gtsam.types import ImuSamples, Sequence, seconds
 
 REST_S = 1.0
 # Datasets whose sequences start at rest (the simulator's runs stand still for 2-2.5 s).
@@ -47,16 +49,24 @@ class TrainSeq:
     R_WB: np.ndarray     # (N, 3, 3) GT at IMU stamps (NaN where not covered)
     v_WB: np.ndarray     # (N, 3) m/s
     p_WB: np.ndarray     # (N, 3) m
-    b0: np.ndarray       # (6,) initial bias at sample 0
+    dataset: str         # picks the b0 rule (:func:`initial_bias`)
     velocity_from_gt: bool  # False: differentiated positions
 
+    @property
+    def imu(self) -> ImuSamples:
+        return ImuSamples(self.t_ns, self.u[:, :3], self.u[:, 3:])
 
-def initial_bias(seq: Sequence) -> np.ndarray:
-    """b0 (6,) at the first IMU sample, by the rule in the module docstring."""
+
+def initial_bias(imu: ImuSamples, dataset: str) -> np.ndarray:
+    """b0 (6,) at the first sample of ``imu`` by the rule in the module docstring.
+
+    ``imu`` is what the bias is subtracted from: the raw samples, or a model's
+    calibrated measurements (:func:`lbdu_gtsam.imu_model.ode_measurements`).
+    """
     b0 = np.zeros(6)
-    if seq.dataset in STARTS_AT_REST:
-        rest = seconds(seq.imu.t_ns, seq.t0_ns) < REST_S
-        b0[:3] = seq.imu.gyro_radps[rest].mean(0)
+    if dataset in STARTS_AT_REST:
+        rest = seconds(imu.t_ns, int(imu.t_ns[0])) < REST_S
+        b0[:3] = imu.gyro_radps[rest].mean(0)
     return b0
 
 
@@ -80,7 +90,7 @@ def prepare(seq: Sequence) -> TrainSeq:
     R, v, p, has_v = gt_at_imu(seq)
     u = np.c_[seq.imu.gyro_radps, seq.imu.accel_mps2]
     return TrainSeq(seq.name, seq.imu.t_ns, u, imu_inputs(seq.imu), np.diff(seconds(seq.imu.t_ns, seq.t0_ns)),
-                    R, v, p, initial_bias(seq), has_v)
+                    R, v, p, seq.dataset, has_v)
 
 
 def input_stats(seqs: list[TrainSeq]) -> tuple[list[float], list[float]]:

@@ -7,7 +7,9 @@ so every mode that takes a b0 gets the same one):
 - ``raw-static``: constant ``b0`` (EuRoC: mean gyro of the first 1 s at rest).
 - ``linear``: the model directory's Linear calibration ``A u~ + c`` (no b0).
 - ``learned``: the bias ODE rolled from ``b0`` at the first IMU sample, sample by
-  sample as an estimator does (:class:`lbdu_gtsam.imu_model.LearnedBiasDynamics`).
+  sample as an estimator does (:class:`lbdu_gtsam.imu_model.LearnedBiasDynamics`),
+  subtracted from the model's measurements (Linear-calibrated for ``ode_input``
+  'linear'; b0 is then the rule applied to the calibrated gyro).
 
 Integration starts at the first IMU sample the ground truth covers and uses the
 torch preintegration (float64), the same recursion the models were trained with.
@@ -19,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.imu_model import LearnedBiasDynamics
+from lbdu_gtsam.imu_model import LearnedBiasDynamics, ode_measurements
 from lbdu_gtsam.training.data import STARTS_AT_REST, gt_at_imu, initial_bias
 from lbdu_gtsam.types import Sequence, seconds
 
@@ -38,7 +40,7 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
             raise DataError(seq.path, "raw-static needs a sequence that starts at rest (EuRoC, "
                             "simulated); "
                             f"this one is {seq.dataset!r}")
-        b0 = initial_bias(seq)
+        b0 = initial_bias(seq.imu, seq.dataset)
         return w - b0[:3], a - b0[3:]
     if model is None:
         raise DataError(seq.path, f"mode {mode!r} needs --model")
@@ -48,8 +50,9 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
             c = model.linear(u).double().numpy()
         return c[:, :3], c[:, 3:]
     if mode == "learned":
-        b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(seq))
-        return w - b[:, :3], a - b[:, 3:]
+        m = ode_measurements(model, seq.imu)
+        b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(m, seq.dataset))
+        return m.gyro_radps - b[:, :3], m.accel_mps2 - b[:, 3:]
     raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 
 

@@ -18,9 +18,10 @@ loop over whole sequences: a field that drifts moves later chunks' start bias
 away, and their loss then pushes it back.
 
 The Linear baseline is not trained by Adam (its steps on ``A`` were driven by
-the ground truth's noise): at the end of each of stages 1-2 it is fitted by
+the ground truth's noise): at the start of each of stages 1-2 it is fitted by
 Gauss-Newton least squares (:func:`fit_linear`) on that stage's windows and
-residuals, which depends on the data only, so resume needs no state for it.
+residuals, which depends on the data only; with ``ode_input='linear'`` the
+stage's ODE is then trained on the calibrated measurements.
 
 Stage 3 fits the uncertainty net with the decoupled NLL and a learned
 ground-truth noise floor (deviations from the paper, :mod:`lbdu_gtsam.training.losses`).
@@ -41,12 +42,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lbdu_gtsam.imu_model import LearnedBiasDynamics
+from lbdu_gtsam.imu_model import LearnedBiasDynamics, ode_measurements
 from lbdu_gtsam.model_dir import save_model
 from lbdu_gtsam.models import ImuModel, ModelConfig
-from lbdu_gtsam.types import ImuNoise, ImuSamples
+from lbdu_gtsam.types import ImuNoise
 from lbdu_gtsam.training import losses
-from lbdu_gtsam.training.data import TrainSeq, input_stats
+from lbdu_gtsam.training.data import TrainSeq, initial_bias, input_stats
 
 STAGES = ("gyro", "accel", "noise")
 CHECKPOINT = "checkpoint.pt"
@@ -133,21 +134,19 @@ def make_chunks(seqs: list[TrainSeq], L: int, n: int, dtype: torch.dtype) -> Chu
                   t(np.concatenate(parts["valid"]) if parts["valid"] else []))
 
 
-def _imu(q: TrainSeq) -> ImuSamples:
-    return ImuSamples(q.t_ns, q.u[:, :3], q.u[:, 3:])
-
-
 def rolled_bias(model: ImuModel, seqs: list[TrainSeq]) -> list[np.ndarray]:
     """Bias at every sample of every sequence from its b0 (estimator's numpy path)."""
-    return [LearnedBiasDynamics(model, _imu(q)).trajectory(q.b0) for q in seqs]
+    return [LearnedBiasDynamics(model, q.imu).trajectory(
+        initial_bias(ode_measurements(model, q.imu), q.dataset)) for q in seqs]
 
 
-def new_model(seqs: list[TrainSeq], preset: Preset, noise: ImuNoise, dataset: str) -> ImuModel:
+def new_model(seqs: list[TrainSeq], preset: Preset, noise: ImuNoise, dataset: str,
+              ode_input: str = "linear") -> ImuModel:
     mean, std = input_stats(seqs)
     lp = np.log(np.r_[np.full(3, noise.gyro_noise ** 2), np.full(3, noise.accel_noise ** 2)])
     cfg = ModelConfig(dataset=dataset, width=preset.width, in_mean=mean, in_std=std,
                       rate_scale=preset.rate_scale, noise_window=16, noise_hidden=preset.noise_hidden,
-                      noise_log_psd0=lp.tolist(), dtype=preset.dtype)
+                      noise_log_psd0=lp.tolist(), dtype=preset.dtype, ode_input=ode_input)
     return ImuModel(cfg)
 
 
@@ -181,6 +180,7 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
     ``gt_log_var`` (9,), default :data:`GT_LOG_VAR0`)."""
     n = stage_shape(stage, preset)[0]
     u, s, dt = ch.u[idx], ch.s[idx], ch.dt[idx]
+    m = model.ode_measurements(u).detach()  # what the bias is subtracted from
     W = u.shape[1] // n
     valid = ch.valid.view(-1, W)[idx].reshape(-1)
     if stage == "noise":
@@ -192,13 +192,13 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
         wins = torch.stack([model.noise.windows(seqs_u[j], kk)
                             for j, kk in zip(ch.seq[idx.numpy()], k)])
         log_psd = model.noise.encode(wins.reshape(-1, *wins.shape[2:])).view(*u.shape[:2], 6)
-        e_R, e_v, e_p, var = losses.window_residuals(u[..., :3] - b[..., :3], u[..., 3:] - b[..., 3:],
+        e_R, e_v, e_p, var = losses.window_residuals(m[..., :3] - b[..., :3], m[..., 3:] - b[..., 3:],
                                                      dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
                                                      losses.decoupled_psd(torch.exp(log_psd)),
                                                      gt_log_var)
         return {"noise": losses.masked_mean(losses.decoupled_nll_loss(e_R, e_v, e_p, var), valid)}
     b, rates = model.bias.rollout(b_start, s, dt)
-    e_R, e_v, e_p, _ = losses.window_residuals(u[..., :3] - b[..., :3], u[..., 3:] - b[..., 3:],
+    e_R, e_v, e_p, _ = losses.window_residuals(m[..., :3] - b[..., :3], m[..., 3:] - b[..., 3:],
                                                dt, ch.R[idx], ch.v[idx], ch.p[idx], n)
     per_window = (losses.rotation_loss(e_R) if stage == "gyro"
                   else losses.velocity_position_loss(e_v, e_p))
@@ -250,13 +250,15 @@ def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
 def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], preset: Preset,
           noise: ImuNoise, dataset: str, seed: int = 0, resume: bool = False,
           progress: bool = True, stop_after_epochs: int | None = None,
-          meta: dict | None = None, init: str | Path | None = None) -> ImuModel:
+          meta: dict | None = None, init: str | Path | None = None,
+          ode_input: str = "linear") -> ImuModel:
     """Train ``stages`` in order on ``seqs``; model directory and checkpoint in ``run_dir``.
 
     ``stop_after_epochs`` ends the run (checkpoint written) after that many epochs in
     total, as an interruption would; ``resume=True`` continues from the checkpoint.
     ``init``: a model directory trained on the same sequences and preset whose bias ODE
     and Linear weights start this run (e.g. to retrain only ``stages=['noise']``).
+    ``ode_input``: what the bias is subtracted from (:mod:`lbdu_gtsam.models`).
     """
     from tqdm import tqdm
 
@@ -264,7 +266,7 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / CHECKPOINT
     torch.manual_seed(seed)
-    model = new_model(seqs, preset, noise, dataset)
+    model = new_model(seqs, preset, noise, dataset, ode_input)
     dtype = model.cfg.torch_dtype
     gt_log_var = torch.nn.Parameter(torch.tensor(GT_LOG_VAR0, dtype=dtype))
     if init is not None:
@@ -295,6 +297,10 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
                 if k in opt_state:
                     o.load_state_dict(opt_state[k])
             opt_state = None
+        if stage != "noise" and state["epoch"] == 0:
+            # Before the ODE: with ode_input 'linear' it is trained on the calibrated
+            # measurements. (A resumed stage has the fit in its checkpoint.)
+            fit_linear(model, stage, ch, n)
         b_start = None
         for epoch in range(state["epoch"], epochs):
             if stop_after_epochs is not None and state["done"] >= stop_after_epochs:
@@ -324,8 +330,6 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
                                     for k, v in rec.items()))
             state["epoch"], state["done"] = epoch + 1, state["done"] + 1
             _checkpoint(ckpt_path, model, opts, state, gt_log_var)
-        if stage != "noise":
-            fit_linear(model, stage, ch, n)
         state["stage"], state["epoch"] = si + 1, 0
         floor = {"gt_noise_sigma": dict(zip(("phi", "v", "p"), torch.exp(0.5 * gt_log_var.detach())
                                             .view(3, 3).tolist()))} if "noise" in stages[:si + 1] else {}
@@ -341,6 +345,9 @@ def _load_bias_stages(model: ImuModel, init: Path) -> None:
     from lbdu_gtsam.model_dir import load_model
 
     src = load_model(init)
+    if src.cfg.ode_input != model.cfg.ode_input:
+        raise DataError(init, f"its bias ODE reads ode_input={src.cfg.ode_input!r}, this run "
+                        f"{model.cfg.ode_input!r}")
     for name in ("bias", "linear"):
         theirs, ours = getattr(src, name).state_dict(), getattr(model, name).state_dict()
         if any(theirs[k].shape != ours[k].shape or

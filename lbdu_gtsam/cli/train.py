@@ -18,6 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--init", default=None, metavar="MODEL_DIR",
                    help="start from this model directory's bias ODE and Linear weights "
                         "(same split and preset), e.g. with --stages noise")
+    p.add_argument("--ode-input", default="linear", choices=["linear", "raw"],
+                   help="what the learned bias is subtracted from: the fitted Linear "
+                        "calibration A u~ + c (default) or the raw samples (the paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.set_defaults(func=run)
@@ -52,6 +55,6 @@ def run(args: argparse.Namespace) -> int:
     seqs = [load_sequence(p) for p in find_split(Path(args.data), args.dataset, "train")]
     train([prepare(s) for s in seqs], args.out, stages=stages, preset=PRESETS[args.preset],
           noise=seqs[0].noise, dataset=args.dataset, seed=args.seed, resume=args.resume,
-          meta={"data": str(args.data)}, init=args.init)
+          meta={"data": str(args.data)}, init=args.init, ode_input=args.ode_input)
     print(f"model directory: {args.out}")
     return 0
