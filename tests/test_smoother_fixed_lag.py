@@ -175,6 +175,37 @@ def test_recovers_from_gtsam_indeterminant_system(perfect):
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
 
 
+def test_recovers_from_a_smart_factor_on_a_marginalized_key(perfect):
+    """GTSAM #1976's family, provoked for real: a smart factor that still holds a pose
+    the fixed-lag smoother has marginalized (the pattern the track strategy avoids by
+    re-adding factors with in-window keys only) makes the update throw."""
+    from gtsam.symbol_shorthand import X
+
+    seq, tracks = perfect
+    vio = FixedLagVio(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
+                                        gt_start(seq), {"sigma_px": 0.05}))
+    step = vio.step
+
+    def step_with_stale_smart_factor(n):
+        if n == 40:
+            assert not vio.smoother.calculateEstimate().exists(X(0))  # marginalized
+            f = gtsam.SmartProjectionPoseFactorCal3DS2(gtsam.noiseModel.Isotropic.Sigma(2, 1.0),
+                                                       gtsam.Cal3DS2())
+            f.add(np.array([0.01, 0.02]), X(0))
+            f.add(np.array([0.03, 0.01]), X(n - 1))
+            g = gtsam.NonlinearFactorGraph()
+            g.add(f)
+            vio.add_factors(g, gtsam.Values())
+        step(n)
+
+    vio.step = step_with_stale_smart_factor
+    res = vio.run()
+    assert res.diagnostics["resets"] == 1
+    assert '"x0", which does not exist' in res.diagnostics["reset_reasons"][0]
+    assert len(res.t_ns) == res.diagnostics["keyframes"]
+    assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
+
+
 class PoisonedSmoother(FailingSmoother):
     """A real iSAM2 smoother whose estimate, from call ``fail_at`` on (once, or for
     good with ``forever``), has a non-finite velocity: a diverged window that
