@@ -120,6 +120,14 @@ def run_batch(problem: EstimationProblem) -> EstimatorResult:
     ``batch_failed`` (None, or why the initial values were returned).
     No ``cov_diag`` (whole-run marginals are not cheap).
     """
+    return optimize_batch(problem)[0]
+
+
+def optimize_batch(problem: EstimationProblem
+                   ) -> tuple[EstimatorResult, gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """:func:`run_batch`'s result, with the whole-run graph and the values it ended at
+    (the initial values when LM failed), for the factor errors of
+    :mod:`lbdu_gtsam.smoother.residuals`."""
     t_start = time.perf_counter()
     opts = GraphOptions.from_options(problem.options)
     mode = resolve_imu_factor(opts, problem.model)
@@ -136,9 +144,13 @@ def run_batch(problem: EstimationProblem) -> EstimatorResult:
     t_opt = time.perf_counter()
     lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     K = len(kf_t)
+    e0 = graph.error(values)
     try:
         est = lm.optimize()
         failed = _first_implausible(est, K, opts)
+        if failed is None and lm.iterations() == 0 and K > 1:
+            # LM returns its input when no step lowers the error: say so, not "refined"
+            failed = f"no LM step lowered the initial error {e0:.3g}"
     except RuntimeError as e:  # GTSAM's exceptions arrive as RuntimeError
         failed = " ".join(str(e).split())[:160]
     if failed is not None:
@@ -149,7 +161,6 @@ def run_batch(problem: EstimationProblem) -> EstimatorResult:
     p = np.stack([est.atPose3(X(n)).translation() for n in range(K)])
     v = np.stack([est.atVector(V(n)) for n in range(K)])
     b = np.stack([from_gtsam_bias(est.atConstantBias(B(n))) for n in range(K)])
-    e0 = graph.error(values)
     trajectories, diag = {}, {"imu_factor": mode, "keyframes": K, "smart_factors": n_smart,
                               "rest_keyframes": n_rest,
                               "batch_init": extra["batch_init"], "initial_error": e0,
@@ -164,4 +175,4 @@ def run_batch(problem: EstimationProblem) -> EstimatorResult:
     return EstimatorResult(kf_t, p, so3.quat_from_matrix(R), v, b, trajectories=trajectories,
                            timing_s={"total": total, "initial_values": t_init,
                                      "optimize": t_opt},
-                           diagnostics=diag)
+                           diagnostics=diag), graph, est

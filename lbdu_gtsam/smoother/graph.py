@@ -66,6 +66,10 @@ class GraphOptions:
     lag_s: float = 3.0
     keyframe_every: int = 4            # every k-th camera frame is a keyframe
     max_keyframe_gap_s: float = 0.25   # IMU-only keyframes fill longer camera gaps
+    # An interval of one IMU sample has a singular covariance (its dv and dp come from
+    # the same accel sample): the first keyframe after the start and the closing one
+    # keep at least this gap (a camera frame closer than that to the start is no keyframe).
+    min_keyframe_gap_s: float = 0.025
     imu_factor: str = "auto"
     relinearize_threshold: float = 0.01
     extra_iterations: int = 0          # extra iSAM2 updates per keyframe
@@ -133,14 +137,18 @@ def keyframe_schedule(frame_t_ns: np.ndarray | None, t0_ns: int, t_end_ns: int,
     """Keyframe stamps (K,) int64 from ``t0_ns`` (the initial state) to ``t_end_ns``,
     and for each camera frame its keyframe index or -1.
 
-    Every ``keyframe_every``-th frame after ``t0_ns`` is a keyframe; a gap longer than
-    ``max_keyframe_gap_s`` (an outage, or no camera at all) gets evenly spaced
-    IMU-only keyframes so the window keeps moving and IMU factors stay short.
+    Every ``keyframe_every``-th frame from ``min_keyframe_gap_s`` after ``t0_ns`` on is
+    a keyframe; a gap longer than ``max_keyframe_gap_s`` (an outage, or no camera at
+    all) gets evenly spaced IMU-only keyframes so the window keeps moving and IMU
+    factors stay short. ``t_end_ns`` closes the run unless a keyframe is within
+    ``min_keyframe_gap_s`` of it.
     """
     frames = np.asarray(frame_t_ns if frame_t_ns is not None else [], dtype=np.int64)
-    in_span = np.nonzero((frames > t0_ns) & (frames <= t_end_ns))[0][::opts.keyframe_every]
+    min_gap_ns = int(opts.min_keyframe_gap_s * 1e9)
+    in_span = np.nonzero((frames >= t0_ns + min_gap_ns)
+                         & (frames <= t_end_ns))[0][::opts.keyframe_every]
     anchors = np.r_[np.int64(t0_ns), frames[in_span]]
-    if anchors[-1] < t_end_ns:
+    if anchors[-1] < t_end_ns - min_gap_ns or len(anchors) == 1:
         anchors = np.r_[anchors, np.int64(t_end_ns)]
     gap_ns = int(opts.max_keyframe_gap_s * 1e9)
     out = [anchors[0]]
