@@ -37,6 +37,24 @@ class EstimationProblem:
 
 
 @dataclass
+class Innovations:
+    """Per-feature chi^2 test of a filter's visual innovations, one entry per tested feature.
+
+    ``chi2`` is ``r^T S^-1 r`` of the feature's whitened residual ``r`` (unit pixel
+    noise) with ``S = H P H^T + I`` under the prior ``P`` of the update, ``dof`` its
+    rows; for a consistent filter ``chi2 ~ chi^2(dof)``. ``t_ns`` (K,) int64 stamp of
+    the update, ``track_id`` (K,) int64, ``chi2`` (K,) float, ``dof`` (K,) int64,
+    ``accepted`` (K,) bool: passed the gate (always True with the gate off).
+    """
+
+    t_ns: np.ndarray
+    track_id: np.ndarray
+    chi2: np.ndarray
+    dof: np.ndarray
+    accepted: np.ndarray
+
+
+@dataclass
 class EstimatorResult:
     """Estimates at camera/keyframe stamps.
 
@@ -44,6 +62,7 @@ class EstimatorResult:
     [dtheta rad^2, dv (m/s)^2, dp m^2, db_g, db_a] where the estimator provides it.
     ``trajectories`` holds extra named outputs (e.g. the smoother's ``smoothed``)
     as ``(t_ns, p_WB, q_WB_wxyz)``. ``timing_s`` maps a stage name to seconds.
+    ``innovations``: the visual innovation tests, where the estimator provides them.
     """
 
     t_ns: np.ndarray
@@ -55,3 +74,4 @@ class EstimatorResult:
     trajectories: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)
     timing_s: dict[str, float] = field(default_factory=dict)
     diagnostics: dict = field(default_factory=dict)
+    innovations: Innovations | None = None

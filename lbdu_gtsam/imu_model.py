@@ -110,33 +110,45 @@ def imu_inputs(imu: ImuSamples) -> np.ndarray:
     return np.c_[u, knot_slopes(seconds(imu.t_ns, int(imu.t_ns[0])), u)]
 
 
-class _ResMLPNumpy:
-    """Numpy twin of :class:`lbdu_gtsam.models.ResMLP` for one bias half, with the
-    input-dependent first-layer term ``W_in[:, 3:] z_s + b_in`` precomputed per sample."""
+class _ResMLPPairNumpy:
+    """Numpy twin of the bias ODE's two :class:`lbdu_gtsam.models.ResMLP` (gyro, accel
+    half), stacked on a leading axis of 2 so that one step is one chain of batched
+    products, with the input-dependent first-layer term ``W_in[:, 3:] z_s + b_in``
+    precomputed per sample."""
 
-    def __init__(self, mlp, zs: np.ndarray, b_scale: float, rate_scale: float) -> None:
-        def np_(t):
-            return t.detach().cpu().double().numpy()
-        W_in = np_(mlp.inp.weight)
-        self.W_b = W_in[:, :3] / b_scale
-        self.pre0 = zs @ W_in[:, 3:].T + np_(mlp.inp.bias)  # (N, width)
-        self.blocks = [(np_(l1.weight), np_(l1.bias), np_(l2.weight), np_(l2.bias))
-                       for l1, l2 in zip(mlp.l1, mlp.l2)]
-        self.W_out = np_(mlp.out.weight) * rate_scale
-        self.b_out = np_(mlp.out.bias) * rate_scale
+    def __init__(self, mlps, zs: np.ndarray, b_scale: np.ndarray,
+                 rate_scale: np.ndarray) -> None:
+        def weights(layers) -> np.ndarray:   # (2, n_out, n_in)
+            return np.stack([layer.weight.detach().cpu().double().numpy() for layer in layers])
+
+        def biases(layers) -> np.ndarray:    # (2, n_out, 1): column vectors
+            return np.stack([layer.bias.detach().cpu().double().numpy()
+                             for layer in layers])[..., None]
+        inp = [mlp.inp for mlp in mlps]
+        W_in = weights(inp)
+        self.W_b = W_in[:, :, :3] / b_scale[:, None, None]
+        self.pre0 = np.stack([zs @ W[:, 3:].T + b[:, 0] for W, b in zip(W_in, biases(inp))],
+                             axis=1)[..., None]                        # (N, 2, width, 1)
+        self.blocks = [(weights(l1), biases(l1), weights(l2), biases(l2))
+                       for l1, l2 in zip(zip(*(mlp.l1 for mlp in mlps)),
+                                         zip(*(mlp.l2 for mlp in mlps)))]
+        out = [mlp.out for mlp in mlps]
+        self.W_out = weights(out) * rate_scale[:, None, None]
+        self.b_out = biases(out)[..., 0] * rate_scale[:, None]
 
     def __call__(self, k: int, b: np.ndarray, jac: bool = True
                  ) -> tuple[np.ndarray, np.ndarray | None]:
-        x = self.W_b @ b + self.pre0[k]
+        """``f`` (2,3) and, with ``jac``, ``df/db`` per half (2,3,3) at ``b`` (6,)."""
+        x = self.W_b @ b.reshape(2, 3, 1) + self.pre0[k]
         dx = self.W_b if jac else None
         for W1, b1, W2, b2 in self.blocks:
             t = np.tanh(W1 @ x + b1)
             x = x + W2 @ t + b2
             if jac:
-                dx = dx + W2 @ ((1.0 - t * t)[:, None] * (W1 @ dx))
+                dx = dx + W2 @ ((1.0 - t * t) * (W1 @ dx))
         t = np.tanh(x)
-        f = self.W_out @ t + self.b_out
-        return f, (self.W_out @ ((1.0 - t * t)[:, None] * dx) if jac else None)
+        f = (self.W_out @ t)[..., 0] + self.b_out
+        return f, (self.W_out @ ((1.0 - t * t) * dx) if jac else None)
 
 
 class LearnedBiasDynamics:
@@ -146,21 +158,19 @@ class LearnedBiasDynamics:
         ode = model.bias
         s = imu_inputs(imu)
         zs = (s - ode.in_mean.double().numpy()) / ode.in_std.double().numpy()
-        bs, rs = ode.bias_scale.double().numpy(), ode.rate_scale.double().numpy()
-        self._g = _ResMLPNumpy(ode.f_g, zs, float(bs[0]), float(rs[0]))
-        self._a = _ResMLPNumpy(ode.f_a, zs, float(bs[1]), float(rs[1]))
+        self._f = _ResMLPPairNumpy((ode.f_g, ode.f_a), zs, ode.bias_scale.double().numpy(),
+                                   ode.rate_scale.double().numpy())
         self._dt = np.diff(seconds(imu.t_ns, int(imu.t_ns[0])))
 
     def rate(self, k: int, b: np.ndarray, jac: bool = True
              ) -> tuple[np.ndarray, np.ndarray | None]:
         """``f(b, t_k)`` (6,) and, with ``jac``, ``df/db`` (6,6) (block diagonal)."""
-        fg, Jg = self._g(k, b[:3], jac)
-        fa, Ja = self._a(k, b[3:], jac)
+        f, J = self._f(k, b, jac)
         F = None
         if jac:
             F = np.zeros((6, 6))
-            F[:3, :3], F[3:, 3:] = Jg, Ja
-        return np.r_[fg, fa], F
+            F[:3, :3], F[3:, 3:] = J
+        return f.reshape(6), F
 
     def step(self, k: int, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
         f, F = self.rate(k, b)
@@ -168,7 +178,7 @@ class LearnedBiasDynamics:
 
     def trajectory(self, b0: np.ndarray, k0: int = 0, k1: int | None = None) -> np.ndarray:
         """Biases (k1-k0+1, 6) at samples k0..k1 by Euler from ``b0`` (no Jacobians)."""
-        k1 = len(self._g.pre0) - 1 if k1 is None else k1
+        k1 = len(self._f.pre0) - 1 if k1 is None else k1
         out = np.empty((k1 - k0 + 1, 6))
         b = np.asarray(b0, dtype=float)
         out[0] = b

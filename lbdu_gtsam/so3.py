@@ -19,12 +19,11 @@ _SMALL = 1e-8
 def hat(w: np.ndarray) -> np.ndarray:
     """Skew-symmetric matrix ``w^x`` of ``(..., 3)`` vectors, shape ``(..., 3, 3)``."""
     w = np.asarray(w, dtype=float)
-    z = np.zeros(w.shape[:-1])
-    return np.stack([
-        np.stack([z, -w[..., 2], w[..., 1]], -1),
-        np.stack([w[..., 2], z, -w[..., 0]], -1),
-        np.stack([-w[..., 1], w[..., 0], z], -1),
-    ], -2)
+    # Filled in place: nested np.stack costs ~4x as much, and the filters call this per step.
+    W = np.zeros(w.shape[:-1] + (3, 3))
+    W[..., 2, 1], W[..., 0, 2], W[..., 1, 0] = w[..., 0], w[..., 1], w[..., 2]
+    W[..., 1, 2], W[..., 2, 0], W[..., 0, 1] = -w[..., 0], -w[..., 1], -w[..., 2]
+    return W
 
 
 def vee(W: np.ndarray) -> np.ndarray:

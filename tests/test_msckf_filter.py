@@ -9,7 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from scipy.stats import chi2
+from scipy.stats import binom, chi2
 
 import msckf_synth
 from lbdu_gtsam import so3
@@ -237,3 +237,64 @@ def test_no_features_runs_imu_only():
     res = _run(s, tracks=empty)
     assert len(res.t_ns) == empty.num_frames and res.diagnostics["features_used"] == 0
     assert np.all(np.diff(res.cov_diag[:, 6]) > 0)      # position variance only grows
+
+
+def test_innovations_are_chi2_distributed_on_consistent_data():
+    """Data matching the filter's model exactly (``msckf_synth``): the pooled
+    statistic ``sum chi2 / sum dof`` of all tested features (gate off: all
+    accepted) lies in the 99.9 % band of chi^2(sum dof) / sum dof; with the gate on,
+    the rejected fraction lies in the 99.9 % binomial band around 5 %."""
+    s = msckf_synth.make(10.0, seed=2)
+    inn = _run(s, chi2_gate=False).innovations
+    assert inn.accepted.all() and len(inn.chi2) > 1000
+    assert np.all(np.isin(inn.t_ns, s.tracks.frame_t_ns))
+    assert np.all(np.isin(inn.track_id, s.tracks.obs_track))
+    D = int(inn.dof.sum())
+    lo, hi = chi2.ppf([0.0005, 0.9995], D) / D
+    assert lo < inn.chi2.sum() / D < hi, (inn.chi2.sum() / D, lo, hi)
+
+    gated = _run(s).innovations
+    n = len(gated.chi2)
+    lo, hi = binom.ppf([0.0005, 0.9995], n, 0.05)
+    assert lo <= np.sum(~gated.accepted) <= hi
+    np.testing.assert_array_equal(gated.accepted, gated.chi2 <= chi2.ppf(0.95, gated.dof))
+
+
+def test_planted_pixel_offsets_give_a_large_statistic_and_are_rejected():
+    """One track's x coordinate moved by +-5 px on alternate frames (a zig-zag no
+    landmark position explains): each of its tests is far beyond chi^2(dof)'s
+    1 - 1e-6 quantile and rejected, while the other features stay consistent."""
+    s = msckf_synth.make(10.0, seed=2)
+    tr = s.tracks
+    tid = np.bincount(tr.obs_track).argmax()                  # the longest track
+    rows = np.nonzero(tr.obs_track == tid)[0]
+    xy = tr.xy_norm.copy()
+    xy[rows, 0] += 5.0 / msckf_synth.FX * (-1.0) ** tr.obs_frame[rows]
+    bad = FeatureTracks(tr.frame_t_ns, tr.obs_frame, tr.obs_track, tr.uv_px, xy)
+    inn = _run(s, tracks=bad).innovations
+    mine = inn.track_id == tid
+    assert mine.sum() >= 2                                    # tested in several windows
+    assert np.all(inn.chi2[mine] > chi2.ppf(1 - 1e-6, inn.dof[mine]))
+    assert not inn.accepted[mine].any()
+    assert np.mean(inn.accepted[~mine]) > 0.9
+
+
+def test_zero_velocity_updates_hold_the_still_start():
+    """``lbdu simulate`` stands still for its first ~2.6 s; the initial state has a
+    zero bias (a static alignment's), so the IMU alone drifts there. The rest test
+    fires on (nearly) every still frame after its first ``zupt_frames``, and the
+    zero-velocity updates keep the error over the rest to a fraction of the drift."""
+    seq = simulate(None, "euroc-like", duration_s=6.0, seed=3)
+    tracks = simulate_tracks(seq, seed=0, config=SynthConfig(pixel_sigma_px=0.3))
+    g = seq.gt.interpolate(np.array([seq.imu.t_ns[0]]))
+    x0 = InitialState(int(seq.imu.t_ns[0]), g.R_WB[0], g.v_WB[0], g.p_WB[0], np.zeros(6))
+    runs = {name: run_msckf(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks, x0,
+                                              {"sigma_px": 0.5, **opts}))
+            for name, opts in (("with", {}), ("without", {"zupt_disparity_px": 0.0}))}
+    gt = seq.gt.interpolate(runs["with"].t_ns)
+    still = np.linalg.norm(gt.v_WB, axis=1) < 1e-6
+    n_rest = still.sum() - MsckfOptions().zupt_frames
+    assert runs["without"].diagnostics["zero_velocity_updates"] == 0
+    assert 0.8 * n_rest <= runs["with"].diagnostics["zero_velocity_updates"] <= n_rest + 5
+    err = {k: np.linalg.norm(r.p_WB - gt.p_WB, axis=1)[still] for k, r in runs.items()}
+    assert err["with"].max() < 0.25 * err["without"].max()

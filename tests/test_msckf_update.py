@@ -29,6 +29,12 @@ def _batch(*arrays):
     return tuple(a[None] for a in arrays)
 
 
+def _dense(H_x):
+    """Per-view clone blocks (m,2,6) as the full (2m,6m) Jacobian, view i on clone i."""
+    from scipy.linalg import block_diag
+    return block_diag(*H_x)
+
+
 def test_triangulation_recovers_the_landmark_from_exact_views():
     R_WB, p_WB, T_BC, p_W, xy = _views(np.random.default_rng(0))
     est, ok = upd.triangulate(*_batch(*upd.camera_poses(R_WB, p_WB, T_BC), xy))
@@ -87,6 +93,7 @@ def test_feature_jacobians_match_numeric_derivatives():
         return r[0], H_x[0], H_f[0]
 
     r0, H_x, H_f = jac(R_WB, p_WB, p_W)
+    H_x = _dense(H_x)
     np.testing.assert_allclose(r0, 0.0, atol=1e-12)
     eps = 1e-6
     m = len(xy)
@@ -142,16 +149,17 @@ def test_whitening_makes_undistorted_pixel_noise_unit():
 def test_nullspace_projection_removes_the_landmark_and_keeps_noise_white():
     rng = np.random.default_rng(3)
     H_f = rng.normal(size=(10, 3))
-    H_x = rng.normal(size=(10, 12))
+    blocks = rng.normal(size=(5, 2, 6))   # 5 views, each on its own clone
     r = rng.normal(size=10)
-    r_o, H_o = upd.nullspace_project(*_batch(r, H_x, H_f))
+    r_o, H_o = upd.nullspace_project(*_batch(r, blocks, H_f))
     r_o, H_o = r_o[0], H_o[0]
-    assert H_o.shape == (7, 12)
+    assert H_o.shape == (7, 30)
     # The residual component explained by any landmark change is gone.
-    r2, _ = upd.nullspace_project(*_batch(r + H_f @ rng.normal(size=3), H_x, H_f))
+    r2, _ = upd.nullspace_project(*_batch(r + H_f @ rng.normal(size=3), blocks, H_f))
     np.testing.assert_allclose(r2[0], r_o, atol=1e-12)
     # Rows are an orthonormal basis of the null space: the Gram matrix of the
     # information is preserved: H_o^T H_o = H_x^T (I - H_f H_f^+) H_x.
+    H_x = _dense(blocks)
     proj = np.eye(10) - H_f @ np.linalg.pinv(H_f)
     np.testing.assert_allclose(H_o.T @ H_o, H_x.T @ proj @ H_x, atol=1e-10)
 
@@ -190,6 +198,19 @@ def test_chi2_statistic_matches_the_dense_formula():
     for f in range(3):
         S = H[f] @ P @ H[f].T + np.eye(5)
         assert stat[f] == pytest.approx(r[f] @ np.linalg.inv(S) @ r[f], rel=1e-10)
+
+
+def test_ekf_update_on_a_column_block_equals_the_zero_padded_one():
+    rng = np.random.default_rng(10)
+    A = rng.normal(size=(9, 9))
+    P = A @ A.T + np.eye(9)
+    H = rng.normal(size=(4, 3))
+    r = rng.normal(size=4)
+    H_full = np.zeros((4, 9))
+    H_full[:, 3:6] = H
+    for a, b in zip(upd.ekf_update(P, H, r, 0.3, cols=slice(3, 6)),
+                    upd.ekf_update(P, H_full, r, 0.3)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("dof", [1, 5, 17])

@@ -6,6 +6,12 @@ densities of ``model.noise_psd``; a camera stamp inside a sample interval splits
 it, so clones sit exactly at the camera times. Each frame: clone the pose, update
 with the tracks that ended and with those seen by the oldest clone when the
 window is full, then marginalize that clone.
+
+Every feature that reaches the chi^2 gate (triangulated, not capped) is recorded
+in ``result.innovations`` (:class:`~lbdu_gtsam.estimator.Innovations`): its
+null-space-projected, whitened residual's ``r^T S^-1 r`` with ``S = H P H^T + I``
+against the clone covariance before the update, ``dof = 2 n_obs - 3``, and whether
+it passed the gate.
 """
 
 from __future__ import annotations
@@ -18,9 +24,9 @@ import numpy as np
 
 from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
+from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, Innovations
 from lbdu_gtsam.msckf import update as upd
-from lbdu_gtsam.msckf.propagation import NB, integrate_nav, process_noise, transition
+from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise, transition
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
 from lbdu_gtsam.vision.motion import at_rest
 
@@ -138,8 +144,9 @@ class _Propagator:
         bs_a = np.asarray(bs)
         w = self.gyro[ks_a] - bs_a[:, :3]
         a = self.acc[ks_a] - bs_a[:, 3:]
-        R, v, p = integrate_nav(st.R_WB, st.v_WB, st.p_WB, w, a, h)
-        Phi = transition(R[:-1], w, a, np.asarray(Fs), h)
+        dR = so3.exp(w * h[:, None])
+        R, v, p = integrate_nav(st.R_WB, st.v_WB, st.p_WB, w, a, h, dR)
+        Phi = transition(R[:-1], w, a, np.asarray(Fs), h, dR)
         Qd = process_noise(R[:-1], self.psd[ks_a], self.walk, h)
         st.propagate_cov(Phi, Qd)
         st.R_WB, st.v_WB, st.p_WB, st.b = R[-1], v[-1], p[-1], np.asarray(b, dtype=float)
@@ -215,38 +222,36 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
     timer = _Timer()
     prop = _Propagator(problem, state, timer)
 
-    tracks = problem.tracks
-    offsets = tracks.frame_slices() if tracks is not None else None
-    obs: dict[int, list[tuple]] = {}   # track id -> [(clone id, x, y, W row-major 2x2)]
+    t_start = time.perf_counter()
+    # ``end_ns`` (shared runner option): stop there, e.g. for ``lbdu run --duration``.
+    end_ns = min(prop.end_ns, int(problem.options.get("end_ns", prop.end_ns)))
+    frames = _frames(problem, prop.now, end_ns)
+    obs = (_Observations(problem.tracks, [fi for fi, _ in frames if fi >= 0], whitener,
+                         opts.zupt_frames) if problem.tracks is not None else None)
+    timer.add("update", t_start)
+    tests: list[tuple] = []   # per update: (t_ns, track ids, chi2, dof, accepted)
     diag = {"imu_gaps": n_gaps, "nan_observations": 0, "duplicate_observations": 0,
             "features_used": 0, "features_gated": 0, "features_untriangulated": 0,
             "features_capped": 0,
             "updates_failed": 0, "zero_velocity_updates": 0, "frames": 0}
     out_t, out_R, out_p, out_v, out_b, out_cov, out_P = [], [], [], [], [], [], []
-    t_start = time.perf_counter()
 
-    # ``end_ns`` (shared runner option): stop there, e.g. for ``lbdu run --duration``.
-    end_ns = min(prop.end_ns, int(problem.options.get("end_ns", prop.end_ns)))
-    for fi, t_c in _frames(problem, prop.now, end_ns):
+    for fi, t_c in frames:
         prop.to(t_c)
-        clone = state.augment(t_c)
+        clone_id = state.augment(t_c)
         if fi >= 0:
             t0 = time.perf_counter()
-            _add_observations(tracks, offsets, fi, clone.id, whitener, obs, diag)
-            if opts.zupt_disparity_px > 0 and _at_rest(obs, clone.id, fx, opts):
+            obs.add(fi, clone_id, diag)
+            if opts.zupt_disparity_px > 0 and obs.at_rest(clone_id, fx, opts):
                 _zero_velocity_update(state, opts.zupt_sigma_mps ** 2, diag)
-            selected = _select_tracks(state, obs, clone.id, opts, diag)
-            if selected:
-                _update(state, selected, T_BC, opts, diag)
+            tids, selected = obs.select(state, clone_id, opts, diag)
+            test = _update(state, tids, obs.gather(selected), T_BC, opts, diag) if tids else None
+            if test is not None:
+                tests.append(test)
             timer.add("update", t0)
-        if len(state.clones) > opts.window:
-            oldest = state.clones[0].id
-            for tid in list(obs):
-                o = obs[tid]   # in clone order: only the first can be the oldest
-                if o[0][0] == oldest:
-                    del o[0]
-                    if not o:
-                        del obs[tid]
+        if state.n_clones > opts.window:
+            if obs is not None:
+                obs.drop_clone(state.clone_ids[0])
             state.marginalize(0)
         diag["frames"] += 1
         out_t.append(t_c)
@@ -269,7 +274,16 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
         t_ns=np.asarray(out_t, dtype=np.int64), p_WB=np.asarray(out_p).reshape(-1, 3),
         q_WB_wxyz=so3.quat_from_matrix(R) if len(R) else np.zeros((0, 4)),
         v_WB=np.asarray(out_v).reshape(-1, 3), b=np.asarray(out_b).reshape(-1, 6),
-        cov_diag=np.asarray(out_cov).reshape(-1, NB), timing_s=timing, diagnostics=diag)
+        cov_diag=np.asarray(out_cov).reshape(-1, NB), timing_s=timing, diagnostics=diag,
+        innovations=_innovations(tests))
+
+
+def _innovations(tests: list[tuple]) -> Innovations:
+    n = [len(x[1]) for x in tests]
+    cat = (lambda i, dtype: np.concatenate([x[i] for x in tests]).astype(dtype)
+           if tests else np.zeros(0, dtype))
+    return Innovations(np.repeat(np.asarray([x[0] for x in tests], dtype=np.int64), n),
+                       cat(1, np.int64), cat(2, float), cat(3, np.int64), cat(4, bool))
 
 
 def _whitener(calib, fx: float, sigma_px: float):
@@ -281,131 +295,172 @@ def _whitener(calib, fx: float, sigma_px: float):
     return lambda xy: distort_jacobian(calib, xy) / sigma_px
 
 
-def _add_observations(tracks, offsets, fi: int, clone_id: int, whitener,
-                      obs: dict[int, list[tuple]], diag: dict) -> None:
-    s, e = int(offsets[fi]), int(offsets[fi + 1])
-    ids = np.asarray(tracks.obs_track[s:e])
-    xy = np.asarray(tracks.xy_norm[s:e], dtype=float)
-    finite = np.all(np.isfinite(xy), axis=1)
-    if not np.all(finite):
-        n = int((~finite).sum())
-        diag["nan_observations"] += n
-        warnings.warn(f"frame {fi}: {n} feature observation(s) with NaN/inf coordinates "
-                      "dropped", stacklevel=3)
-    ids, xy = ids[finite], xy[finite]
-    W = whitener(xy).reshape(-1, 4)
-    seen = set()
-    for tid, row in zip(ids.tolist(), np.c_[xy, W].tolist()):
-        if tid in seen:
-            diag["duplicate_observations"] += 1
-            continue
-        seen.add(tid)
-        obs.setdefault(tid, []).append((clone_id, *row))
+class _Observations:
+    """The feature observations not used yet, per track.
 
+    ``table`` has a row per observation of ``tracks``: ``[clone id, x, y, W (2x2
+    row-major)]``, the whitener computed up front for the frames ``fis`` to be
+    processed (one vectorized call), the clone when its frame is; ``pending[tid]``
+    lists the ``(clone id, row)`` of the track's observations since it was last
+    used, in clone order. ``recent`` keeps the ``(track ids, rows)`` of the last
+    frames for the rest test.
+    """
 
-def _at_rest(obs: dict, clone_id: int, fx: float, opts: MsckfOptions) -> bool:
-    """:func:`~lbdu_gtsam.vision.motion.at_rest` on the tracks seen now and
-    ``zupt_frames`` frames ago (since their last update)."""
-    past = clone_id - opts.zupt_frames
-    then, now = [], []
-    for o in obs.values():
-        if o[-1][0] != clone_id or o[0][0] > past:
-            continue
-        x = next(x for x in o if x[0] >= past)
-        if x[0] == past:
-            then.append(x[1:3])
-            now.append(o[-1][1:3])
-    return at_rest(np.reshape(then, (-1, 2)), np.reshape(now, (-1, 2)), fx,
-                   sigma_px=opts.sigma_px, min_disparity_px=opts.zupt_disparity_px,
-                   min_tracks=opts.zupt_min_tracks)
+    def __init__(self, tracks, fis: list[int], whitener, rest_frames: int) -> None:
+        self.tracks = tracks
+        self.offsets = tracks.frame_slices()
+        self.table = np.full((tracks.num_obs, 7), np.nan)
+        if fis:
+            span = slice(int(self.offsets[min(fis)]), int(self.offsets[max(fis) + 1]))
+            xy = np.asarray(tracks.xy_norm[span], dtype=float)
+            finite = np.isfinite(xy).all(1)
+            rows = span.start + np.flatnonzero(finite)
+            self.table[rows, 1:3] = xy[finite]
+            self.table[rows, 3:] = whitener(xy[finite]).reshape(-1, 4)
+        self.pending: dict[int, list[tuple[int, int]]] = {}
+        self.recent: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.rest_frames = rest_frames
+
+    def add(self, fi: int, clone_id: int, diag: dict) -> None:
+        """Frame ``fi``'s observations, seen by clone ``clone_id``: NaN/inf ones
+        dropped, a track seen twice kept once (its first)."""
+        s, e = int(self.offsets[fi]), int(self.offsets[fi + 1])
+        ids = np.asarray(self.tracks.obs_track[s:e])
+        xy = np.asarray(self.tracks.xy_norm[s:e], dtype=float)
+        finite = np.isfinite(xy).all(1)
+        if not finite.all():
+            n = int((~finite).sum())
+            diag["nan_observations"] += n
+            warnings.warn(f"frame {fi}: {n} feature observation(s) with NaN/inf coordinates "
+                          "dropped", stacklevel=3)
+        rows = s + np.flatnonzero(finite)
+        ids = ids[finite]
+        first = np.unique(ids, return_index=True)[1]
+        if len(first) < len(ids):
+            diag["duplicate_observations"] += len(ids) - len(first)
+            first.sort()   # keep the order of the frame
+            ids, rows = ids[first], rows[first]
+        self.table[rows, 0] = clone_id
+        obs = self.pending
+        for tid, row in zip(ids.tolist(), rows.tolist()):
+            obs.setdefault(tid, []).append((clone_id, row))
+        self.recent[clone_id] = (ids, rows)
+        for c in [c for c in self.recent if c < clone_id - self.rest_frames]:
+            del self.recent[c]
+
+    def at_rest(self, clone_id: int, fx: float, opts: MsckfOptions) -> bool:
+        """:func:`~lbdu_gtsam.vision.motion.at_rest` on the tracks seen now and
+        ``zupt_frames`` frames ago (since their last update)."""
+        past = clone_id - opts.zupt_frames
+        ids, rows = self.recent[clone_id]
+        ids_then, rows_then = self.recent.get(past, (ids[:0], rows[:0]))
+        _, i, j = np.intersect1d(ids, ids_then, assume_unique=True, return_indices=True)
+        # Seen then and now, and not used in between: one list since ``past``.
+        same = [n for n, tid in enumerate(ids[i].tolist()) if self.pending[tid][0][0] <= past]
+        return at_rest(self.table[rows_then[j[same]], 1:3], self.table[rows[i[same]], 1:3], fx,
+                       sigma_px=opts.sigma_px, min_disparity_px=opts.zupt_disparity_px,
+                       min_tracks=opts.zupt_min_tracks)
+
+    def select(self, state: MsckfState, clone_id: int, opts: MsckfOptions,
+               diag: dict) -> tuple[list[int], list[list[tuple[int, int]]]]:
+        """Track ids and observations to use now: those that ended (not seen in this
+        frame) and, when the window is over-full, those seen by the oldest clone; at
+        most ``max_update_features``, the longest. They are removed here."""
+        obs = self.pending
+        window_full = state.n_clones > opts.window
+        oldest = state.clone_ids[0]
+        selected = []
+        for tid in list(obs):
+            o = obs[tid]
+            lost = o[-1][0] != clone_id
+            if lost or (window_full and o[0][0] == oldest):
+                if len(o) >= opts.min_track_obs:
+                    selected.append((tid, o))
+                    del obs[tid]
+                elif lost:
+                    del obs[tid]
+        if len(selected) > opts.max_update_features:
+            selected.sort(key=lambda x: len(x[1]), reverse=True)
+            diag["features_capped"] += len(selected) - opts.max_update_features
+            del selected[opts.max_update_features:]
+        return [x[0] for x in selected], [x[1] for x in selected]
+
+    def gather(self, selected: list[list[tuple[int, int]]]) -> tuple[np.ndarray, np.ndarray]:
+        """``(F, m, 7)`` table rows of the selected tracks (``m`` the longest) and
+        ``valid`` (F,m); a shorter track is padded with its first view's clone, zero
+        ``x, y`` and whitener (no weight)."""
+        n = np.array([len(o) for o in selected])
+        valid = np.arange(n.max()) < n[:, None]
+        a = np.zeros(valid.shape + (7,))
+        a[valid] = self.table[[row for o in selected for _, row in o]]
+        a[..., 0] = np.where(valid, a[..., 0], a[:, :1, 0])
+        return a, valid
+
+    def drop_clone(self, clone_id: int) -> None:
+        """Forget the observations of clone ``clone_id``, the oldest."""
+        obs = self.pending
+        for tid in list(obs):
+            o = obs[tid]   # in clone order: only the first can be the oldest
+            if o[0][0] == clone_id:
+                del o[0]
+                if not o:
+                    del obs[tid]
 
 
 def _zero_velocity_update(state: MsckfState, var: float, diag: dict) -> None:
     state.sync()
-    H = np.zeros((3, state.dim))
-    H[:, 3:6] = np.eye(3)
-    dx, state.P = upd.ekf_update(state.P, H, -state.v_WB, var)
+    dx, state.P = upd.ekf_update(state.P, np.eye(3), -state.v_WB, var, cols=V)
     state.boxplus(dx)
     diag["zero_velocity_updates"] += 1
 
 
-def _select_tracks(state: MsckfState, obs: dict, clone_id: int, opts: MsckfOptions,
-                   diag: dict) -> list[list[tuple]]:
-    """Tracks to use now: those that ended (not seen in this frame) and, when the
-    window is over-full, those seen by the oldest clone; at most
-    ``max_update_features``, the longest. They leave ``obs``."""
-    window_full = len(state.clones) > opts.window
-    oldest = state.clones[0].id
-    selected = []
-    for tid in list(obs):
-        o = obs[tid]
-        lost = o[-1][0] != clone_id
-        if lost or (window_full and o[0][0] == oldest):
-            if len(o) >= opts.min_track_obs:
-                selected.append(o)
-                del obs[tid]
-            elif lost:
-                del obs[tid]
-    if len(selected) > opts.max_update_features:
-        selected.sort(key=len, reverse=True)
-        diag["features_capped"] += len(selected) - opts.max_update_features
-        del selected[opts.max_update_features:]
-    return selected
-
-
-def _update(state: MsckfState, selected: list, T_BC: np.ndarray, opts: MsckfOptions,
-            diag: dict) -> None:
-    """One EKF update from all ``selected`` tracks, in one padded batch."""
+def _update(state: MsckfState, tids: list[int], views: tuple[np.ndarray, np.ndarray],
+            T_BC: np.ndarray, opts: MsckfOptions, diag: dict) -> tuple | None:
+    """One EKF update from the selected tracks (ids ``tids``) in one padded batch,
+    ``views`` from :meth:`_Observations.gather`; returns its gate tests
+    ``(t_ns, track ids, chi2, dof, accepted)`` (None when no feature was triangulated)."""
     state.sync()
-    first = state.clones[0].id
-    R_all = np.asarray([c.R_WB for c in state.clones])
-    p_all = np.asarray([c.p_WB for c in state.clones])
-    F, m = len(selected), max(len(o) for o in selected)
-    n_obs = np.array([len(o) for o in selected])
-    valid = np.arange(m) < n_obs[:, None]
-    a = np.zeros((F, m, 7))
-    a[valid] = np.concatenate(selected)
-    # Padded slots: the first view's clone and pose, zero whitener (no weight).
-    a[..., 0] = np.where(valid, a[..., 0], a[:, :1, 0])
-    idx = a[..., 0].astype(int) - first
+    a, valid = views
+    F, m = valid.shape
+    idx = a[..., 0].astype(int) - state.clone_ids[0]
     xy, W = a[..., 1:3], a[..., 3:].reshape(F, m, 2, 2)
-    R_WB, p_WB = R_all[idx], p_all[idx]
+    R_WB, p_WB = state.clone_R_WB[idx], state.clone_p_WB[idx]
     p_W, ok = upd.triangulate(*upd.camera_poses(R_WB, p_WB, T_BC), xy, valid)
     r, H_x, H_f, ok_j = upd.feature_jacobians(R_WB, p_WB, T_BC, p_W, xy, valid)
     ok &= ok_j
-    diag["features_untriangulated"] += int((~ok).sum())
-    if not np.any(ok):
-        return
+    diag["features_untriangulated"] += int(F - ok.sum())
+    if not ok.any():
+        return None
     r, H_x, H_f = upd.whiten(W[ok], r[ok], H_x[ok], H_f[ok])
     r_o, H_o = upd.nullspace_project(r, H_x, H_f)
     # Each feature's rows over all clone columns (the IMU columns are zero); padded
-    # views (zero columns) go to a scratch block so they overwrite nothing.
-    n_cl = len(state.clones)
-    idx = np.where(valid[ok], idx[ok], n_cl)
-    cols = (CLONE_DIM * idx[:, :, None] + np.arange(CLONE_DIM)).reshape(len(r_o), -1)
+    # views (zero blocks) go to a scratch clone so they overwrite nothing.
+    n_cl = state.n_clones
     Fo, k = r_o.shape
-    H = np.zeros((Fo, k, CLONE_DIM * (n_cl + 1)))
-    H[np.arange(Fo)[:, None, None], np.arange(k)[None, :, None], cols[:, None, :]] = H_o
-    H = H[..., :CLONE_DIM * n_cl]
-    dof = 2 * n_obs[ok] - 3
-    if opts.chi2_gate:
-        passed = upd.chi2_statistic(r_o, H, state.P[NB:, NB:]) <= upd.chi2_95(dof)
-        diag["features_gated"] += int((~passed).sum())
-        r_o, H, dof = r_o[passed], H[passed], dof[passed]
-        if not len(r_o):
-            return
-    diag["features_used"] += len(r_o)
-    # Drop the padding's zero rows; compress once, update once.
-    keep = np.arange(k) < dof[:, None]
+    H = np.zeros((Fo, k, n_cl + 1, CLONE_DIM))
+    H[np.arange(Fo)[:, None], :, np.where(valid[ok], idx[ok], n_cl)] = \
+        np.swapaxes(H_o.reshape(Fo, k, m, CLONE_DIM), 1, 2)
+    H = H[:, :, :n_cl].reshape(Fo, k, -1)
+    dof = 2 * valid[ok].sum(1) - 3
+    stat = upd.chi2_statistic(r_o, H, state.P[NB:, NB:])
+    passed = stat <= upd.chi2_95(dof) if opts.chi2_gate else np.ones(Fo, bool)
+    test = (state.clone_t_ns[-1], np.asarray(tids)[ok], stat, dof, passed)
+    n_used = int(passed.sum())
+    diag["features_gated"] += Fo - n_used
+    if not n_used:
+        return test
+    diag["features_used"] += n_used
+    # The accepted features' rows without the padding's zero rows; compress once,
+    # update once.
+    keep = passed[:, None] & (np.arange(k) < dof[:, None])
     r, H_c = upd.compress(r_o[keep], H[keep])
-    H = np.zeros((len(r), state.dim))
-    H[:, NB:] = H_c
     try:
-        dx, P = upd.ekf_update(state.P, H, r)
+        dx, P = upd.ekf_update(state.P, H_c, r, cols=slice(NB, None))
     except np.linalg.LinAlgError:
         diag["updates_failed"] += 1
         warnings.warn("visual update skipped: innovation covariance not positive definite",
                       stacklevel=3)
-        return
+        return test
     state.P = P
     state.boxplus(dx)
+    return test

@@ -26,13 +26,15 @@ NB = 15
 
 
 def integrate_nav(R_WB: np.ndarray, v_WB: np.ndarray, p_WB: np.ndarray, w_B: np.ndarray,
-                  a_B: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  a_B: np.ndarray, dt_s: np.ndarray, dR: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Integrate ``n`` steps from one state; returns ``R (n+1,3,3), v (n+1,3), p (n+1,3)``.
 
-    ``w_B`` (n,3) rad/s and ``a_B`` (n,3) m/s^2 are bias-corrected, ``dt_s`` (n,) s.
+    ``w_B`` (n,3) rad/s and ``a_B`` (n,3) m/s^2 are bias-corrected, ``dt_s`` (n,) s;
+    ``dR``: the increments ``Exp(w_B dt_s)`` (n,3,3) when the caller has them.
     """
     n = len(dt_s)
-    dR = so3.exp(w_B * dt_s[:, None])
+    dR = so3.exp(w_B * dt_s[:, None]) if dR is None else dR
     R = np.empty((n + 1, 3, 3))
     R[0] = R_WB
     for j in range(n):
@@ -67,15 +69,17 @@ def error_dynamics(R_WB: np.ndarray, w_B: np.ndarray, a_B: np.ndarray,
 
 
 def transition(R_WB: np.ndarray, w_B: np.ndarray, a_B: np.ndarray, F_bb: np.ndarray,
-               dt_s: np.ndarray) -> np.ndarray:
+               dt_s: np.ndarray, dR: np.ndarray | None = None) -> np.ndarray:
     """``Phi = exp(F dt)`` (n,15,15): second-order series, rotation block exact.
 
     The neglected terms are third order in ``|F| dt`` (about 1e-8 at 200 Hz and
-    1 rad/s); the attitude block uses the exact ``Exp(w dt)^T``.
+    1 rad/s); the attitude block uses the exact ``Exp(w dt)^T`` (``dR``, when the
+    caller has it).
     """
     Fdt = error_dynamics(R_WB, w_B, a_B, F_bb) * dt_s[:, None, None]
     Phi = np.eye(NB) + Fdt + 0.5 * (Fdt @ Fdt)
-    Phi[:, TH, TH] = np.swapaxes(so3.exp(w_B * dt_s[:, None]), -1, -2)
+    dR = so3.exp(w_B * dt_s[:, None]) if dR is None else dR
+    Phi[:, TH, TH] = np.swapaxes(dR, -1, -2)
     return Phi
 
 

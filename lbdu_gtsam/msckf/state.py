@@ -18,33 +18,39 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.msckf.propagation import NB
 
 CLONE_DIM = 6
-
-
-@dataclass
-class Clone:
-    id: int
-    t_ns: int
-    R_WB: np.ndarray
-    p_WB: np.ndarray
+_POSE = np.r_[0:3, 6:9]   # the IMU error's [dtheta, dp] rows
 
 
 @dataclass
 class MsckfState:
-    """Mean ``R_WB, v_WB (m/s), p_WB (m), b = [b_g rad/s, b_a m/s^2]`` and covariance ``P``."""
+    """Mean ``R_WB, v_WB (m/s), p_WB (m), b = [b_g rad/s, b_a m/s^2]`` and covariance ``P``.
+
+    The window's clones, oldest first: ``clone_ids``, camera stamps ``clone_t_ns``
+    and body poses ``clone_R_WB`` (n,3,3), ``clone_p_WB`` (n,3) m, kept stacked so
+    that updates gather and correct them in one numpy call.
+    """
 
     R_WB: np.ndarray
     v_WB: np.ndarray
     p_WB: np.ndarray
     b: np.ndarray
     P: np.ndarray
-    clones: list[Clone] = field(default_factory=list)
-    # Transition accumulated since the last sync, applied to the IMU-clone block.
-    Phi_pending: np.ndarray = field(default_factory=lambda: np.eye(NB))
+    clone_ids: list[int] = field(default_factory=list)
+    clone_t_ns: list[int] = field(default_factory=list)
+    clone_R_WB: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    clone_p_WB: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    # Transition accumulated since the last sync, applied to the IMU-clone block
+    # (None: the identity, nothing pending).
+    Phi_pending: np.ndarray | None = None
     _next_id: int = 0
 
     @property
+    def n_clones(self) -> int:
+        return len(self.clone_ids)
+
+    @property
     def dim(self) -> int:
-        return NB + CLONE_DIM * len(self.clones)
+        return NB + CLONE_DIM * self.n_clones
 
     def propagate_cov(self, Phi: np.ndarray, Qd: np.ndarray) -> None:
         """Apply steps ``Phi`` (n,15,15), ``Qd`` (n,15,15) to the IMU block."""
@@ -52,54 +58,51 @@ class MsckfState:
         acc = self.Phi_pending
         for F, Q in zip(Phi, Qd):
             P = F @ P @ F.T + Q
-            acc = F @ acc
+            acc = F if acc is None else F @ acc
         self.P[:NB, :NB] = 0.5 * (P + P.T)
         self.Phi_pending = acc
 
     def sync(self) -> None:
         """Bring the IMU-clone cross-covariance up to the current IMU time."""
-        if self.clones:
+        if self.Phi_pending is not None and self.clone_ids:
             cross = self.Phi_pending @ self.P[:NB, NB:]
             self.P[:NB, NB:] = cross
             self.P[NB:, :NB] = cross.T
-        self.Phi_pending = np.eye(NB)
+        self.Phi_pending = None
 
-    def augment(self, t_ns: int) -> Clone:
-        """Clone the current body pose; its error is the IMU's ``[dtheta, dp]``."""
+    def augment(self, t_ns: int) -> int:
+        """Clone the current body pose (its error is the IMU's ``[dtheta, dp]``); its id."""
         self.sync()
         n = self.dim
-        rows = np.r_[0:3, 6:9]
-        P = np.zeros((n + CLONE_DIM, n + CLONE_DIM))
+        P = np.empty((n + CLONE_DIM, n + CLONE_DIM))
         P[:n, :n] = self.P
-        P[n:, :n] = self.P[rows, :]
-        P[:n, n:] = self.P[:, rows]
-        P[n:, n:] = self.P[np.ix_(rows, rows)]
+        P[n:, :n] = self.P[_POSE]
+        P[:n, n:] = self.P[:, _POSE]
+        P[n:, n:] = self.P[_POSE][:, _POSE]
         self.P = P
-        clone = Clone(self._next_id, int(t_ns), self.R_WB.copy(), self.p_WB.copy())
+        self.clone_ids.append(self._next_id)
+        self.clone_t_ns.append(int(t_ns))
+        self.clone_R_WB = np.concatenate([self.clone_R_WB, self.R_WB[None]])
+        self.clone_p_WB = np.concatenate([self.clone_p_WB, self.p_WB[None]])
         self._next_id += 1
-        self.clones.append(clone)
-        return clone
+        return self._next_id - 1
 
     def marginalize(self, index: int) -> None:
         """Drop clone ``index`` (position in the window) and its covariance rows."""
         self.sync()
-        s = NB + CLONE_DIM * index
-        keep = np.r_[0:s, s + CLONE_DIM:self.dim]
-        self.P = self.P[np.ix_(keep, keep)]
-        del self.clones[index]
-
-    def clone_column(self, index: int) -> int:
-        return NB + CLONE_DIM * index
+        rows = np.arange(NB + CLONE_DIM * index, NB + CLONE_DIM * (index + 1))
+        self.P = np.delete(np.delete(self.P, rows, 0), rows, 1)
+        del self.clone_ids[index], self.clone_t_ns[index]
+        self.clone_R_WB = np.delete(self.clone_R_WB, index, axis=0)
+        self.clone_p_WB = np.delete(self.clone_p_WB, index, axis=0)
 
     def boxplus(self, dx: np.ndarray) -> None:
         """Apply a correction ``dx`` (dim,) on the manifold (right rotation error)."""
-        self.R_WB = self.R_WB @ so3.exp(dx[0:3])
+        d = dx[NB:].reshape(-1, CLONE_DIM)
+        dR = so3.exp(np.concatenate([dx[None, 0:3], d[:, :3]]))
+        self.R_WB = self.R_WB @ dR[0]
         self.v_WB = self.v_WB + dx[3:6]
         self.p_WB = self.p_WB + dx[6:9]
         self.b = self.b + dx[9:15]
-        if self.clones:
-            d = dx[NB:].reshape(-1, CLONE_DIM)
-            dR = so3.exp(d[:, :3])
-            for c, dRi, dpi in zip(self.clones, dR, d[:, 3:]):
-                c.R_WB = c.R_WB @ dRi
-                c.p_WB = c.p_WB + dpi
+        self.clone_R_WB = self.clone_R_WB @ dR[1:]
+        self.clone_p_WB = self.clone_p_WB + d[:, 3:]

@@ -56,12 +56,27 @@ def camera_poses(R_WB: np.ndarray, p_WB: np.ndarray,
     return R_WB @ T_BC[:3, :3], p_WB + np.einsum("...ij,j->...i", R_WB, T_BC[:3, 3])
 
 
+def _cofactor_index() -> np.ndarray:
+    """Flat indices (4,9) into a 3x3 matrix such that its cofactor matrix is
+    ``A[i0] * A[i1] - A[i2] * A[i3]``: row i of it is row i+1 cross row i+2."""
+    n1, n2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+    i, j = np.repeat(np.arange(3), 3), np.tile(np.arange(3), 3)
+    return np.stack([3 * n1[i] + n1[j], 3 * n2[i] + n2[j], 3 * n1[i] + n2[j], 3 * n2[i] + n1[j]])
+
+
+_COFACTOR = _cofactor_index()
+
+
 def _solve3(A: np.ndarray, b: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched 3x3 solves; rows not ``ok`` or numerically singular come back 0, not ok."""
-    ok = ok & (np.abs(np.linalg.det(A)) > 1e-300)
-    A = np.where(ok[:, None, None], A, np.eye(3))
-    x = np.linalg.solve(A, b[..., None])[..., 0]
-    ok = ok & np.all(np.isfinite(x), axis=1)
+    """Batched 3x3 solves by the adjugate (in closed form: these systems are tiny and
+    many, and a LAPACK call per batch costs more than the arithmetic); rows not ``ok``
+    or numerically singular come back 0, not ok."""
+    T = A.reshape(-1, 9)[:, _COFACTOR]
+    C = (T[:, 0] * T[:, 1] - T[:, 2] * T[:, 3]).reshape(-1, 3, 3)
+    det = np.einsum("fi,fi->f", A[:, 0], C[:, 0])
+    ok = ok & (np.abs(det) > 1e-300)
+    x = np.einsum("fij,fi->fj", C, b) / np.where(ok, det, 1.0)[:, None]
+    ok &= np.isfinite(x).all(1)
     return np.where(ok[:, None], x, 0.0), ok
 
 
@@ -78,65 +93,70 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, xy: np.ndarray,
     """
     F, m = xy.shape[:2]
     valid = np.ones((F, m), bool) if valid is None else valid
+    invalid = ~valid
     wgt = valid.astype(float)
-    R_AW = np.swapaxes(R_WC[:, 0], -1, -2)
-    R_AC = R_AW[:, None] @ R_WC                                   # camera i -> anchor
-    p_AC = np.einsum("fij,fmj->fmi", R_AW, p_WC - p_WC[:, :1])    # camera origins in anchor
-    bear = np.einsum("fmij,fmj->fmi", R_AC, np.concatenate([xy, np.ones((F, m, 1))], -1))
-    bear /= np.linalg.norm(bear, axis=-1, keepdims=True)
-    cos = np.einsum("fai,fbi->fab", bear, bear)
-    cos = np.where(valid[:, :, None] & valid[:, None, :], cos, 1.0).reshape(F, -1)
-    ok = cos.min(axis=1) < np.cos(limits.min_parallax_rad)
-    proj = (np.eye(3) - bear[..., :, None] * bear[..., None, :]) * wgt[..., None, None]
-    A = proj.sum(axis=1)
-    c = np.einsum("fmij,fmj->fi", proj, p_AC)
+    R_WA, p_WA = R_WC[:, 0], p_WC[:, 0]
+    R_CA = np.swapaxes(R_WC, -1, -2) @ R_WA[:, None]              # anchor -> camera i
+    d_W = p_WC - p_WA[:, None]
+    p_AC = d_W @ R_WA                                               # camera origins in anchor
+    p_CA = -np.einsum("fmji,fmj->fmi", R_WC, d_W)                  # anchor origin in camera i
+    bear = R_CA[..., 2, :] + np.einsum("fmji,fmj->fmi", R_CA[..., :2, :], xy)
+    bear /= np.sqrt(np.einsum("fmi,fmi->fm", bear, bear))[..., None]
+    # Parallax: the widest angle between two valid bearings (padding repeats the first).
+    bear_v = np.where(valid[..., None], bear, bear[:, :1])
+    ok = (bear_v @ np.swapaxes(bear_v, -1, -2)).reshape(F, -1).min(1) \
+        < np.cos(limits.min_parallax_rad)
+    # Sums over the views of w (I - b b^T) and w (I - b b^T) p_AC.
+    bear_wt = np.swapaxes(bear * wgt[..., None], -1, -2)
+    A = wgt.sum(1)[:, None, None] * np.eye(3) - bear_wt @ bear
+    c = (p_AC * wgt[..., None]).sum(1) \
+        - (bear_wt @ np.einsum("fmi,fmi->fm", bear, p_AC)[..., None])[..., 0]
     ev = np.linalg.eigvalsh(np.where(ok[:, None, None], A, np.eye(3)))   # A is symmetric PSD
     ok &= ev[:, 0] * limits.max_condition > ev[:, 2]
     p_A, ok = _solve3(A, c, ok)
     ok &= p_A[:, 2] > limits.min_depth_m
-    # Inverse depth in the anchor: p_Ci = R_CA (alpha, beta, 1) / rho + p_CiA.
-    R_CA = np.swapaxes(R_AC, -1, -2)
-    p_CA = -np.einsum("fmij,fmj->fmi", R_CA, p_AC)
+    # Inverse depth in the anchor: p_Ci = R_CA (alpha, beta, 1) / rho + p_CiA = J x + R_CA[:, 2].
     z_A = np.where(ok, p_A[:, 2], 1.0)
-    x = np.c_[p_A[:, 0] / z_A, p_A[:, 1] / z_A, 1.0 / z_A]
+    x = p_A / z_A[:, None]
+    x[:, 2] = 1.0 / z_A
     J = np.concatenate([R_CA[..., :2], p_CA[..., None]], axis=-1)   # dh/dx (F,m,3,3)
+    J_xy, J_z, R_CA_z = J[..., :2, :], J[..., 2:, :], R_CA[..., 2]
     active = ok.copy()
     for _ in range(limits.iterations):
-        h = np.einsum("fmij,fj->fmi", R_CA[..., :2], x[:, :2]) + R_CA[..., 2] \
-            + x[:, 2, None, None] * p_CA
-        ok &= np.all((h[..., 2] > 0) | ~valid, axis=1) | ~active
+        h = np.einsum("fmij,fj->fmi", J, x) + R_CA_z
+        ok &= ((h[..., 2] > 0) | invalid).all(1) | ~active
         active &= ok
         hz = np.where(active[:, None] & valid, h[..., 2], 1.0)
         z = h[..., :2] / hz[..., None]
-        r = ((xy - z) * wgt[..., None]).reshape(F, -1)
-        dz_dh = np.zeros((F, m, 2, 3))
-        dz_dh[..., 0, 0] = dz_dh[..., 1, 1] = wgt / hz
-        dz_dh[..., :, 2] = -z * (wgt / hz)[..., None]
-        H = (dz_dh @ J).reshape(F, -1, 3)
-        Ht = np.swapaxes(H, -1, -2)
-        dx, solved = _solve3(Ht @ H, np.einsum("fij,fj->fi", Ht, r), active)
+        # Rows dz/dx = (J_xy - z J_z) / h_z and residuals, weighted: [H | r] (F,2m,4).
+        Hr = np.concatenate([(J_xy - z[..., None] * J_z) * (wgt / hz)[..., None, None],
+                             ((xy - z) * wgt[..., None])[..., None]], axis=-1).reshape(F, -1, 4)
+        M = np.swapaxes(Hr, -1, -2) @ Hr
+        dx, solved = _solve3(M[:, :3, :3], M[:, :3, 3], active)
         ok &= solved | ~active
         x = x + dx
-        active &= ~((np.abs(dx[:, 0]) + np.abs(dx[:, 1]) < 1e-9)
-                    & (np.abs(dx[:, 2]) < 1e-9 * (1.0 + np.abs(x[:, 2]))))
-        if not np.any(active):
+        adx = np.abs(dx)
+        active &= (adx[:, 0] + adx[:, 1] >= 1e-9) | (adx[:, 2] >= 1e-9 * (1.0 + np.abs(x[:, 2])))
+        if not active.any():
             break
     ok &= x[:, 2] > 0
     rho = np.where(ok, x[:, 2], 1.0)
-    p_A = np.c_[x[:, :2], np.ones(F)] / rho[:, None]
+    p_A = np.concatenate([x[:, :2], np.ones((F, 1))], axis=1) / rho[:, None]
     depth = np.einsum("fmj,fj->fm", R_CA[..., 2, :], p_A) + p_CA[..., 2]
-    ok &= np.all((depth >= limits.min_depth_m) & (depth <= limits.max_depth_m) | ~valid, axis=1)
-    p_W = np.einsum("fij,fj->fi", R_WC[:, 0], p_A) + p_WC[:, 0]
+    ok &= ((depth >= limits.min_depth_m) & (depth <= limits.max_depth_m) | invalid).all(1)
+    p_W = np.einsum("fij,fj->fi", R_WA, p_A) + p_WA
     return p_W, ok
 
 
 def feature_jacobians(R_WB: np.ndarray, p_WB: np.ndarray, T_BC: np.ndarray, p_W: np.ndarray,
                       xy: np.ndarray, valid: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Residuals ``r`` (F,2m), clone Jacobians ``H_x`` (F,2m,6m) on each observing
-    clone's ``[dtheta, dp]``, landmark Jacobians ``H_f`` (F,2m,3) and ``ok`` (F,):
-    False where the landmark is behind one of the (valid) cameras.
+    """Residuals ``r`` (F,2m), clone Jacobians ``H_x`` (F,m,2,6), landmark Jacobians
+    ``H_f`` (F,2m,3) and ``ok`` (F,): False where the landmark is behind one of the
+    (valid) cameras.
 
+    ``H_x[:, i]`` are view ``i``'s two rows on its own clone's ``[dtheta, dp]``; its
+    rows on the other clones are zero, so only these blocks are formed.
     ``R_WB`` (F,m,3,3), ``p_WB`` (F,m,3), ``p_W`` (F,3), ``xy`` (F,m,2), ``valid`` (F,m).
     """
     F, m = xy.shape[:2]
@@ -146,47 +166,44 @@ def feature_jacobians(R_WB: np.ndarray, p_WB: np.ndarray, T_BC: np.ndarray, p_W:
     p_B = np.einsum("fmij,fmj->fmi", R_BW, p_W[:, None] - p_WB)
     p_C = (p_B - p_BC) @ R_BC
     front = (p_C[..., 2] > 0) & valid
-    ok = np.all(front | ~valid, axis=1)
+    ok = (front | ~valid).all(1)
     inv = 1.0 / np.where(front, p_C[..., 2], 1.0)
     z = p_C[..., :2] * inv[..., None]
-    J_pi = np.zeros((F, m, 2, 3))
-    J_pi[..., 0, 0] = J_pi[..., 1, 1] = inv
-    J_pi[..., :, 2] = -z * inv[..., None]
-    J_pi_CB = J_pi @ R_BC.T                     # d z / d p_B
+    # d z / d p_B = J_pi R_CB with J_pi = [I | -z] / Z.
+    R_CB = R_BC.T
+    J_pi_CB = (R_CB[:2] - z[..., None] * R_CB[2:]) * inv[..., None, None]
     H_f = J_pi_CB @ R_BW                        # d z / d p_W
     H_th = J_pi_CB @ so3.hat(p_B)               # R = R^ Exp(dtheta): p_B ~ p_B + p_B^ dtheta
-    H_x = np.zeros((F, m, 2, m, 6))
-    i = np.arange(m)
-    # Advanced indices around a slice put the view axis first: (m, F, 2, 3).
-    H_x[:, i, :, i, :3] = np.moveaxis(H_th, 1, 0)
-    H_x[:, i, :, i, 3:] = -np.moveaxis(H_f, 1, 0)
-    return (xy - z).reshape(F, -1), H_x.reshape(F, 2 * m, 6 * m), H_f.reshape(F, -1, 3), ok
+    H_x = np.concatenate([H_th, -H_f], axis=-1)
+    return (xy - z).reshape(F, -1), H_x, H_f.reshape(F, -1, 3), ok
 
 
 def whiten(W: np.ndarray, r: np.ndarray, H_x: np.ndarray,
            H_f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Apply each view's 2x2 whitener ``W`` (F,m,2,2) to its two rows of ``r, H_x, H_f``."""
+    """Apply each view's 2x2 whitener ``W`` (F,m,2,2) to its two rows of ``r`` (F,2m),
+    ``H_x`` (F,m,2,6) and ``H_f`` (F,2m,3)."""
     F, m = W.shape[:2]
-
-    def rows(A: np.ndarray) -> np.ndarray:
-        return np.einsum("fmij,fmj...->fmi...", W, A.reshape(F, m, 2, *A.shape[2:])
-                         ).reshape(A.shape)
-
-    return rows(r), rows(H_x), rows(H_f)
+    return ((W @ r.reshape(F, m, 2, 1)).reshape(r.shape), W @ H_x,
+            (W @ H_f.reshape(F, m, 2, 3)).reshape(H_f.shape))
 
 
 def nullspace_project(r: np.ndarray, H_x: np.ndarray,
                       H_f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Project onto the left null space of each ``H_f``: ``(Q_2^T r, Q_2^T H_x)``, 2m-3 rows.
 
+    ``r`` (F,2m), ``H_x`` (F,m,2,6) per-view blocks (:func:`feature_jacobians`),
+    ``H_f`` (F,2m,3); ``Q_2^T H_x`` comes back dense over the views' clones, (F,2m-3,6m).
     ``Q_2`` (from one batched Householder QR) has orthonormal columns, so unit
     measurement noise stays unit. A Householder reflector of a column with zero
     trailing rows leaves those rows alone, so a feature padded to ``m`` slots from
     ``n`` views has its ``2n - 3`` rows first and exact zeros after them.
     """
+    F, m = H_x.shape[:2]
     Q = np.linalg.qr(H_f, mode="complete")[0]
     Q2t = np.swapaxes(Q[..., 3:], -1, -2)
-    return np.einsum("fij,fj->fi", Q2t, r), Q2t @ H_x
+    k = Q2t.shape[1]
+    H_o = np.swapaxes(np.swapaxes(Q2t.reshape(F, k, m, 2), 1, 2) @ H_x, 1, 2).reshape(F, k, 6 * m)
+    return (Q2t @ r[..., None])[..., 0], H_o
 
 
 def chi2_statistic(r: np.ndarray, H: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -209,21 +226,32 @@ def chi2_statistic(r: np.ndarray, H: np.ndarray, P: np.ndarray) -> np.ndarray:
 
 
 def compress(r: np.ndarray, H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Thin QR of a tall ``H``: the same information in at most ``H.shape[1]`` rows."""
-    if H.shape[0] <= H.shape[1]:
+    """Thin QR of a tall ``H``: the same information in at most ``H.shape[1]`` rows.
+
+    The triangular factor of ``[H | r]`` holds both ``R`` and ``Q^T r``, so ``Q``
+    itself is never formed.
+    """
+    n = H.shape[1]
+    if H.shape[0] <= n:
         return r, H
-    Q, Rh = np.linalg.qr(H, mode="reduced")
-    return Q.T @ r, Rh
+    R = np.linalg.qr(np.concatenate([H, r[:, None]], axis=1), mode="r")
+    return R[:n, n], R[:n, :n]
 
 
-def ekf_update(P: np.ndarray, H: np.ndarray, r: np.ndarray,
-               var: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Correction ``dx = K r`` and ``P+ = P - K S K^T`` (symmetrized), noise ``var I``."""
-    PHt = P @ H.T
-    S = H @ PHt + var * np.eye(len(r))
+def ekf_update(P: np.ndarray, H: np.ndarray, r: np.ndarray, var: float = 1.0,
+               cols: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    """Correction ``dx = K r`` and ``P+ = P - K S K^T`` (symmetrized), noise ``var I``.
+
+    ``H`` (k, c) is the Jacobian on the states ``cols``; it is zero on all others
+    (those columns are never formed).
+    """
+    PHt = P[:, cols] @ H.T
+    S = H @ PHt[cols] + var * np.eye(len(r))
     L = np.linalg.cholesky(S)
-    # K = P H^T S^-1 via the Cholesky factor: W = P H^T L^-T, K S K^T = W W^T.
-    W = solve_triangular(L, PHt.T, lower=True).T
-    dx = W @ solve_triangular(L, r, lower=True)
+    # K = P H^T S^-1 via the Cholesky factor: W = P H^T L^-T, K S K^T = W W^T;
+    # one triangular solve gives both L^-1 H P and L^-1 r.
+    B = solve_triangular(L, np.concatenate([PHt.T, r[:, None]], axis=1), lower=True)
+    W = B[:, :-1].T
+    dx = W @ B[:, -1]
     P_new = P - W @ W.T
     return dx, 0.5 * (P_new + P_new.T)
