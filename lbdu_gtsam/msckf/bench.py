@@ -5,7 +5,9 @@ tracks, the filter runs twice on the same problem: random-walk bias + datasheet
 noise, then the learned bias ODE + learned noise (``--model``; without one, an
 untrained model of the default architecture, which costs the same to evaluate).
 The measurement runs in a child process with BLAS limited to one thread, so the
-numbers are single-core ones. Real-time factor = sequence span / filter time.
+numbers are single-core ones. Real-time factor = sequence span / filter time,
+by the wall clock and by the process's CPU time (which other jobs on a shared
+machine inflate much less than the wall clock).
 """
 
 from __future__ import annotations
@@ -56,11 +58,13 @@ def measure(seq_dir: Path, model_dir: Path | None) -> dict:
         bound = bind(seq.imu, model, bias=bias, noise=noise, noise_params=seq.noise)
         t_bind = time.perf_counter() - t0
         x0 = from_ground_truth(seq, bound)
+        cpu0 = time.process_time()
         res = run_msckf(EstimationProblem(seq, bound, tracks, x0, {}))
+        cpu = time.process_time() - cpu0
         span = float(res.t_ns[-1] - x0.t_ns) * 1e-9
         t = res.timing_s
-        rows[name] = {"span_s": span, "bind_s": t_bind, **t,
-                      "realtime_factor": span / t["total"],
+        rows[name] = {"span_s": span, "bind_s": t_bind, **t, "cpu_s": cpu,
+                      "realtime_factor": span / t["total"], "realtime_factor_cpu": span / cpu,
                       "features_used": res.diagnostics["features_used"]}
     return {"sequence": seq.name, "model": model_note,
             "obs_per_frame": tracks.num_obs / max(tracks.num_frames, 1), "runs": rows}
@@ -87,9 +91,12 @@ def bench(args: argparse.Namespace) -> int:
         print(f"{k:<16}{raw[k]:>10.2f}{lrn[k]:>10.2f}{lrn[k] / raw[k]:>8.2f}")
     # Binding runs the noise net over the sequence once, before the filter.
     print(f"{'bind (once)':<16}{raw['bind_s']:>10.2f}{lrn['bind_s']:>10.2f}{'':>8}")
-    print(f"{'real-time factor':<16}{raw['realtime_factor']:>9.1f}x{lrn['realtime_factor']:>9.1f}x"
-          f"{lrn['realtime_factor'] / raw['realtime_factor']:>8.2f}")
-    print(f"learned adds {100 * (lrn['total'] / raw['total'] - 1):.0f}% filter time "
+    print(f"{'CPU time':<16}{raw['cpu_s']:>10.2f}{lrn['cpu_s']:>10.2f}"
+          f"{lrn['cpu_s'] / raw['cpu_s']:>8.2f}")
+    for key, label in (("realtime_factor", "x real (wall)"), ("realtime_factor_cpu", "x real (CPU)")):
+        print(f"{label:<16}{raw[key]:>9.1f}x{lrn[key]:>9.1f}x{lrn[key] / raw[key]:>8.2f}")
+    print(f"learned adds {100 * (lrn['total'] / raw['total'] - 1):.0f}% filter wall time, "
+          f"{100 * (lrn['cpu_s'] / raw['cpu_s'] - 1):.0f}% CPU time "
           "(targets: raw >= 20x real time, learned <= +30%)")
     return 0
 

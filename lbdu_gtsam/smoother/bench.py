@@ -7,7 +7,9 @@ tracks, the smoother runs on the same problem and window with each IMU factor:
 (``ImuFactor`` + ``BetweenFactorConstantBias``), ``learned`` (the project's Python
 ``LearnedImuFactor`` + ``NeuralBiasFactor`` on the random-walk model, i.e. the
 same math as ``native``) and, with ``--model``, the learned bias ODE and noise.
-Real-time factor = sequence span / smoother time; ratio = time / combined's time.
+Real-time factor = sequence span / smoother time, by the wall clock and by the
+process's CPU time (GTSAM may use several threads; on a shared machine the wall
+clock counts other jobs); ratios = time / combined's time, both ways.
 """
 
 from __future__ import annotations
@@ -54,18 +56,20 @@ def measure(seq_dir: Path, model_dir: Path | None) -> dict:
     for imu_factor, bias, noise in variants:
         model = bind(seq.imu, model_dir, bias=bias, noise=noise, noise_params=seq.noise)
         x0 = from_ground_truth(seq, model)
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         res = run_smoother(EstimationProblem(seq, model, tracks, x0, {"imu_factor": imu_factor}))
-        secs = time.perf_counter() - t0
+        secs, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         span = float(res.t_ns[-1] - x0.t_ns) * 1e-9
         traj = GroundTruth(res.t_ns, res.p_WB, res.q_WB_wxyz)
         ape = evaluate(traj, seq.gt).to_dict()["ape_m"]
         rows[f"{imu_factor} ({bias}/{noise})"] = {
-            "seconds": secs, "span_s": span, "realtime_factor": span / secs,
+            "seconds": secs, "cpu_s": cpu, "span_s": span, "realtime_factor": span / secs,
+            "realtime_factor_cpu": span / cpu,
             "keyframes": len(res.t_ns), "resets": res.diagnostics["resets"], "ape_m": ape}
-    ref = rows["combined (raw/fixed)"]["seconds"]
+    ref = rows["combined (raw/fixed)"]
     for r in rows.values():
-        r["ratio_to_combined"] = r["seconds"] / ref
+        r["ratio_to_combined"] = r["seconds"] / ref["seconds"]
+        r["ratio_to_combined_cpu"] = r["cpu_s"] / ref["cpu_s"]
     return {"sequence": seq.name, "model": str(model_dir) if model_dir else None, "rows": rows}
 
 
@@ -76,9 +80,11 @@ def bench(args: argparse.Namespace) -> int:
         return 0
     print(f"fixed-lag smoother on {out['sequence']} (semi-synthetic tracks, seed 0); "
           "targets: >= 5x real time, <= 1.5x combined")
-    print(f"{'IMU factor':<28}{'seconds':>9}{'x real time':>13}{'/ combined':>12}"
-          f"{'APE m':>8}{'resets':>8}")
+    print(f"{'IMU factor':<28}{'seconds':>9}{'CPU s':>8}{'x real (wall)':>15}{'x real (CPU)':>14}"
+          f"{'/ comb. wall':>13}{'/ comb. CPU':>12}{'APE m':>8}{'resets':>8}")
     for name, r in out["rows"].items():
-        print(f"{name:<28}{r['seconds']:>9.1f}{r['realtime_factor']:>13.2f}"
-              f"{r['ratio_to_combined']:>12.2f}{r['ape_m']:>8.3f}{r['resets']:>8d}")
+        print(f"{name:<28}{r['seconds']:>9.1f}{r['cpu_s']:>8.1f}{r['realtime_factor']:>15.2f}"
+              f"{r['realtime_factor_cpu']:>14.2f}{r['ratio_to_combined']:>13.2f}"
+              f"{r['ratio_to_combined_cpu']:>12.2f}{r['ape_m']:>8.3f}"
+              f"{r['resets']:>8d}")
     return 0
