@@ -54,6 +54,7 @@ class RunConfig:
     init: str = "gt"
     duration_s: float | None = None
     options: dict = field(default_factory=dict)
+    start_ns: int | None = None  # --init gt only: start at the first sample at or after this
 
 
 def load_estimator(name: str) -> Callable[[EstimationProblem], EstimatorResult]:
@@ -151,7 +152,9 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
         tracks = apply_protocols(tracks, seq.calib, seq.t0_ns, outage=cfg.outage,
                                  distortion=track_distortion)
     if cfg.init == "gt":
-        x0 = initial_state.from_ground_truth(seq, model)
+        x0 = initial_state.from_ground_truth(seq, model, cfg.start_ns)
+    elif cfg.start_ns is not None:
+        raise DataError("--init", f"a start stamp needs --init gt, got {cfg.init!r}")
     elif cfg.init == "static":
         x0 = initial_state.static(seq, model)
     else:

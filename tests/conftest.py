@@ -11,6 +11,11 @@ from pathlib import Path
 
 import pytest
 
+# One torch thread: the suite's tensors are small, and on a 2-core CI box torch's
+# default pool oversubscribes the cores (measured 10-50x slower diagnose tests).
+torch = pytest.importorskip("torch")
+torch.set_num_threads(1)
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("LBDU_DATA", ROOT.parent / "shared" / "data"))
 

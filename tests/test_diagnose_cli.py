@@ -22,8 +22,12 @@ def test_sequence_without_ground_truth_is_a_one_line_error(tmp_path, capsys):
     assert "ground truth" in err and str(seq) in err
 
 
-def test_learned_model_dir_is_refused_until_a_torch_binding_exists(tmp_path, capsys):
+def test_folder_that_is_not_a_model_directory_is_a_one_line_error(tmp_path, capsys):
     seq = write_imu_only(tmp_path)
     assert main(["diagnose", "--data", str(seq), "--model", str(tmp_path),
                  "--out", str(tmp_path / "out")]) == 2
-    assert "raw model" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not a model directory" in err
+    assert main(["diagnose", "--data", str(seq), "--mode", "linear",
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "needs --model" in capsys.readouterr().err

@@ -13,34 +13,59 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--train", nargs="*", default=None,
                    help="sequences to fit the fix on (default: first half of each --data)")
     p.add_argument("--model", help="model directory from `lbdu train` (default: raw model)")
+    p.add_argument("--mode", choices=["raw", "linear", "learned"],
+                   help="residuals under the raw measurements, the model's Linear calibration "
+                   "or its learned bias and noise (default: learned with --model, else raw)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--window", type=float, default=1.0, help="trace window, s (default 1)")
     p.add_argument("--segment", type=float, default=20.0,
                    help="bias nuisance segment, s (default 20)")
     p.add_argument("--alpha", type=float, default=0.01, help="family-wise level (default 0.01)")
+    p.add_argument("--vision", help="also run the estimators with these tracks, test their "
+                   "innovations and, with a fix, compare their APE/RPE before and after it on "
+                   "the held-out data: simulate | tracks:FILE | klt (one --data sequence for a "
+                   "file)")
+    p.add_argument("--estimators", default="msckf,smoother,batch",
+                   help="with --vision: comma-separated, of msckf, smoother, batch (default all)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic tracks")
+    p.add_argument("--duration", type=float, metavar="S",
+                   help="with --vision: stop the estimators S s after the start")
+    p.add_argument("--sigma-px", type=float, help="estimators' feature noise std in px (default 1)")
     p.add_argument("--json", action="store_true", help="print diagnosis.json to stdout")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from lbdu_gtsam.diagnose import pipeline, report
+    from lbdu_gtsam.diagnose import innovations, pipeline, report
+    from lbdu_gtsam.diagnose.bindings import ModelBinding
     from lbdu_gtsam.errors import DataError
     from lbdu_gtsam.io.asl import load_sequence
 
-    if args.model:
-        raise DataError(args.model, "learned-model diagnosis needs a torch model binding, "
-                        "which is not available yet; run without --model (raw model)")
     data = [load_sequence(p) for p in args.data]
     train = [load_sequence(p) for p in args.train] if args.train else None
+    mode = args.mode or ("learned" if args.model else "raw")
+    model = ModelBinding(args.model, mode, data + (train or []))
     opts = pipeline.Options(trace_window_s=args.window, segment_s=args.segment,
                             alpha=args.alpha)
-    d = pipeline.diagnose(data, train, opts)
+    name = mode if mode == "raw" else f"{mode} ({args.model})"
+    vio = None
+    if args.vision:
+        if args.vision.startswith("tracks:") and len(data) > 1:
+            raise DataError("--vision", "a track file belongs to one sequence; pass one --data")
+        options = {} if args.sigma_px is None else {"sigma_px": args.sigma_px}
+        vo = innovations.VisionOptions(
+            args.vision, tuple(e.strip() for e in args.estimators.split(",") if e.strip()),
+            args.seed, args.duration, options, args.alpha)
+        vio = innovations.Estimators(vo, args.model, mode)
+    d = pipeline.diagnose(data, train, opts, model, name, vio)
     out = report.write(d, args.out)
     if args.json:
         print(json.dumps(d.json, indent=2))
     else:
         print(f"wrote {out / 'report.md'}")
-        for line in d.json["claims"]:
+        for line in d.json["claims"] + (d.json["vio"]["claims"] if vio else []):
             print(line)
+        if vio:
+            print("VIO before/after the fix:", report.vio_fix_summary(d.json["before_after_vio"]))
         print("accepted effects:", ", ".join(d.json["accepted"]) or "none")
     return 0

@@ -10,18 +10,26 @@
    after the fix. In both cases the per-segment bias is re-estimated on the
    evaluated data (it is a nuisance an estimator tracks online), so the numbers
    compare the calibration alone.
+4. With vision (``vio``, an :class:`~lbdu_gtsam.diagnose.innovations.Estimators`):
+   the estimators' consistency on the whole data sequences (without the fix), and
+   ``before_after_vio``: each estimator on the same held-out data twice, the IMU as
+   is and with the fix, same tracks, seed and start (the second half's first sample
+   where the halves are used: pose and velocity from the ground truth, the bias by
+   the runner's rule at the sequence's own start, carried there by the model). Each
+   run holds its APE/RPE/AOE (``lbdu_gtsam.runner.evaluate``) and the tracks' SHA-1;
+   without an accepted effect the entry says there is nothing to compare.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from lbdu_gtsam.diagnose import stats
-from lbdu_gtsam.diagnose.calibration import ImuCalibration
+from lbdu_gtsam.diagnose.calibration import GRAVITY_TERM, ImuCalibration
 from lbdu_gtsam.diagnose.candidates import CANDIDATES
 from lbdu_gtsam.diagnose.regression import Selection, forward_select, nested_tests
 from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, window_residuals,
@@ -29,6 +37,9 @@ from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, win
 from lbdu_gtsam.diagnose.trace import (TraceProblem, default_candidates, segment_biases,
                                        seq_windows, stack)
 from lbdu_gtsam.types import Sequence
+
+if TYPE_CHECKING:
+    from lbdu_gtsam.diagnose.innovations import Estimators
 
 ModelFactory = Callable[[Sequence], InputModel]
 
@@ -213,19 +224,27 @@ class Diagnosis:
 
 def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
              opts: Options = Options(), model: ModelFactory = raw_model,
-             model_name: str = "raw") -> Diagnosis:
-    """The whole loop (module docstring). ``data``/``train`` need ground truth."""
+             model_name: str = "raw", vio: Estimators | None = None) -> Diagnosis:
+    """The whole loop (module docstring). ``data``/``train`` need ground truth.
+    ``vio``: the estimators to run with vision, or None."""
     problem, sel = trace(data, opts, model)
     accepted = {t.name for t in sel.accepted}
     first = sel.tests[0] if sel.tests else []
     if train:
         fit_seqs, eval_seqs = train, data
-        split = "fit on --train sequences, evaluated on the --data sequences"
+        # (sequence, estimator start stamp): the held-out data for the VIO runs.
+        held_out = [(s, None) for s in data]
+        evaluated = "the --data sequences"
+        split = f"fit on --train sequences, evaluated on {evaluated}"
     else:
         halves = [(len(s.imu) // 2) for s in data]
         fit_seqs = [with_imu(s, None, (0, h)) for s, h in zip(data, halves)]
         eval_seqs = [with_imu(s, None, (h, len(s.imu))) for s, h in zip(data, halves)]
-        split = "fit on the first half of each --data sequence, evaluated on the second half"
+        # The whole sequence, started at the half: the runner's initial-bias rule needs
+        # the sequence's own start (EuRoC's at rest), not the middle of the motion.
+        held_out = [(s, int(s.imu.t_ns[h])) for s, h in zip(data, halves)]
+        evaluated = "the second half of each --data sequence"
+        split = f"fit on the first half of each --data sequence, evaluated on {evaluated}"
     fit_sel = trace(fit_seqs, opts, model)[1]
     calib = calibration_of(fit_sel)
     after_seqs = [with_imu(s, calib) for s in eval_seqs]
@@ -264,7 +283,22 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
         "after_fix_remaining": _effect_rows(after_tests, set()),
         "statistics": st_before,
         "claims": claims(st_trace),
-        "vio": "not available: diagnose evaluates open-loop IMU integration only; VIO "
-               "innovations (MSCKF, smoother) are not wired in",
+        "vio": "not run (no --vision): open-loop IMU integration only",
+        "before_after_vio": "not run (no --vision)",
     }
+    if vio is not None:
+        from lbdu_gtsam.diagnose import innovations
+
+        runs = [e for s in data for e in vio.consistency(s)]
+        doc["vio"] = {"runs": runs, "claims": innovations.claims(runs),
+                      "note": "estimators run on the --data sequences (span per run), "
+                              "without the fix"}
+        if any(n != GRAVITY_TERM for n, _ in calib.terms):
+            doc["before_after_vio"] = {
+                "evaluated_on": evaluated, "vision": vio.vision.vision,
+                "runs": [e for s, t in held_out for e in vio.before_after(s, calib, t)]}
+        else:
+            doc["before_after_vio"] = ("no fix: nothing to compare" if not calib.terms else
+                                       "no fix the estimators apply (gravity_magnitude only; "
+                                       "their gravity is fixed): nothing to compare")
     return Diagnosis(doc, calib, problem, sel)

@@ -41,7 +41,8 @@ def markdown(d: Diagnosis) -> str:
         b, a = e["before"], e["after"]
         out.append(f"| {e['sequence']} | {e['horizon_s']:g} | {b['aoe_deg']:.4f} | "
                    f"{a['aoe_deg']:.4f} | {b['ape_m']:.4f} | {a['ape_m']:.4f} |")
-    out += ["", f"VIO: {j['vio']}.", "", "## Residual statistics (nuisance bias removed)", "",
+    out += [""] + _vio_fix(j["before_after_vio"]) + [""] + _vio(j["vio"]) + [
+            "", "## Residual statistics (nuisance bias removed)", "",
             "| window s | block | chi2/dof | verdict | Ljung-Box p (x,y,z) | rms (x,y,z) |",
             "|---|---|---|---|---|---|"]
     for st in j["statistics"]:
@@ -51,6 +52,88 @@ def markdown(d: Diagnosis) -> str:
             out.append(f"| {st['window_s']:g} | e_{name} | {b['chi2_per_dof']:.3g} | "
                        f"{b['verdict']} | {lb} | {rms} |")
     return "\n".join(out) + "\n"
+
+
+def _num(x: float | None, fmt: str = ".3f") -> str:
+    return "–" if x is None or not np.isfinite(x) else format(x, fmt)
+
+
+def _metric(run: dict, key: str) -> float | None:
+    return run["metrics"].get(key)
+
+
+def vio_fix_summary(v: dict | str) -> str:
+    """One line per diagnosis: each estimator's APE and RPE before -> after the fix."""
+    if isinstance(v, str):
+        return v
+    return "; ".join(f"{e['estimator']} on {e['sequence']}: APE "
+                     f"{_num(_metric(e['before'], 'ape_m'))} -> "
+                     f"{_num(_metric(e['after'], 'ape_m'))} m, RPE "
+                     f"{_num(_metric(e['before'], 'rpe_m'))} -> "
+                     f"{_num(_metric(e['after'], 'rpe_m'))} m" for e in v["runs"])
+
+
+def _vio_fix(v: dict | str) -> list[str]:
+    if isinstance(v, str):
+        return [f"VIO before/after the fix: {v}."]
+    out = ["## VIO before/after the fix", "",
+           f"Each estimator on {v['evaluated_on']}, twice from the same start with the same "
+           f"{v['vision']} tracks (their SHA-1 per run in diagnosis.json) and seed: the IMU as "
+           "is, then corrected by the fix above. APE and AOE after SE(3) alignment, RPE over "
+           "the runner's distance (delta_m in diagnosis.json); lower is better.", "",
+           "| sequence | estimator | start s | span s | APE m before | APE m after | "
+           "RPE m before | RPE m after | AOE deg before | AOE deg after |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for e in v["runs"]:
+        b, a = e["before"], e["after"]
+        cells = [_num(_metric(r, k)) for k in ("ape_m", "rpe_m", "aoe_deg") for r in (b, a)]
+        out.append(f"| {e['sequence']} | {e['estimator']} | {e['start_s']:.1f} | "
+                   f"{b['span_s']:.1f} | " + " | ".join(cells) + " |")
+    skipped = sorted({n for e in v["runs"] for n in e["notes"]["not_applied"]})
+    if skipped:
+        out += ["", f"Not applied to the estimators: {', '.join(skipped)} (their gravity is "
+                "fixed)."]
+    # A run without numbers (diverged, outside the ground truth) says why in its note.
+    notes = [f"- {e['estimator']} on {e['sequence']} {side}: {e[side]['metrics']['note']}"
+             for e in v["runs"] for side in ("before", "after") if "note" in e[side]["metrics"]]
+    return out + ([""] + notes if notes else [])
+
+
+def _vio(v: dict | str) -> list[str]:
+    if isinstance(v, str):
+        return [f"VIO: {v}."]
+    out = ["## Estimator consistency (vision)", "", f"{v['note']}. MSCKF: chi2 of the features "
+           "at its gate (accepted: against the gate-truncated mean). Smoother/batch: each "
+           "factor's whitened error 2 error(values) at the optimum against its dof after the "
+           "optimizer's leverage (dimension minus what fitting took). Priors on an initial state "
+           "taken from the ground truth (the runner's --init gt), and no-motion factors where "
+           "the platform really stands still, read conservative by construction.", ""]
+    out += [f"- {c}" for c in v["claims"]]
+    out += ["", "| sequence | estimator | span s | covers | APE m | RPE m |",
+            "|---|---|---|---|---|---|"]
+    for e in v["runs"]:
+        ape, rpe = (e["metrics"].get(k) for k in ("ape_m", "rpe_m"))
+        out.append(f"| {e['sequence']} | {e['estimator']} | {e['span_s']:.1f} | "
+                   f"{e['notes']['covers']} | {_num(ape)} | {_num(rpe)} |")
+    out += ["", "chi2/dof: pooled sum over its dof (the verdict's test); > q95: items above "
+            "their own 95 % quantile (5 % expected); median ratio: median of chi2_i over the "
+            "median of chi2(dof_i) (1 expected; a wrong noise scale moves it, a few gross "
+            "errors do not). Accepted features: dof is the gate-truncated mean; gate "
+            "rejections: the count over its expectation (5 %).", "",
+            "| sequence | estimator | group | n | chi2/dof | dof | > q95 | median ratio "
+            "| verdict |", "|---|---|---|---|---|---|---|---|---|"]
+    for e in v["runs"]:
+        rows = ([("accepted features", e["msckf"]["accepted"]),
+                 ("all tested features", e["msckf"]["all_tested"]),
+                 ("gate rejections", e["msckf"]["exceedances"])] if "msckf" in e else [])
+        rows += list(e.get("factors", {}).items())
+        for g, d in rows:
+            frac = _num(100 * d.get("frac_above_q95", float("nan")), ".1f")
+            out.append(f"| {e['sequence']} | {e['estimator']} | {g} | {d['n']} | "
+                       f"{_num(d['chi2_per_dof'], '.3g')} | {_num(d['dof'], '.1f')} | "
+                       f"{frac}{' %' if frac != '–' else ''} | "
+                       f"{_num(d.get('median_ratio'), '.3g')} | {d['verdict']} |")
+    return out
 
 
 def plots(d: Diagnosis, out: Path) -> list[str]:

@@ -97,7 +97,7 @@ class Consistency:
     """
 
     chi2: float
-    dof: int
+    dof: float
     p: float
 
     @property
@@ -114,9 +114,13 @@ def consistency(z: np.ndarray) -> Consistency:
     """NEES-style test of whitened residuals ``z`` (any shape, all entries used)."""
     z = np.asarray(z, float).ravel()
     z = z[np.isfinite(z)]
-    chi2 = float(z @ z)
-    dof = int(z.size)
-    if dof == 0:
+    return chi2_test(float(z @ z), int(z.size))
+
+
+def chi2_test(chi2: float, dof: float) -> Consistency:
+    """Two-sided test of a sum of squares ``chi2`` against chi^2(``dof``); ``dof`` may
+    be fractional (an effective dof, e.g. after an optimizer's leverage)."""
+    if not dof > 0:
         return Consistency(float("nan"), 0, float("nan"))
     tail = min(stats.chi2.sf(chi2, dof), stats.chi2.cdf(chi2, dof))
     return Consistency(chi2, dof, float(min(1.0, 2.0 * tail)))

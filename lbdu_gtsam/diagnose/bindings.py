@@ -1,0 +1,127 @@
+"""The diagnosis's :class:`~lbdu_gtsam.diagnose.residuals.InputModel` of a model directory.
+
+Modes (``lbdu diagnose --model DIR --mode``), the same as ``lbdu integrate``'s:
+
+- ``raw``: the measurements, datasheet noise (:class:`~.residuals.RawInputs`; the
+  model directory is not read).
+- ``linear``: the directory's Linear calibration ``A u~ + c``, datasheet noise
+  (the paper's Linear baseline has no noise model).
+- ``learned``: what the estimators get from ``imu_model.bind(bias='learned',
+  noise='learned')``: the bias ODE rolled from ``b0`` over the whole sequence and
+  subtracted from the model's measurements (Linear-calibrated for
+  ``ode_input='linear'``), whitened by the learned densities.
+
+The learned bias enters the residual as a function of time, held fixed when the
+input Jacobian is taken (:func:`~.residuals.input_jacobian`): its response to an
+input perturbation is integrated at the ODE's rate scale (1e-5 rad/s^2), orders
+below the perturbation's direct effect over one window.
+
+``b0``: the training rule (:func:`lbdu_gtsam.training.data.initial_bias`) on the
+first sample. A stretch cut out of a longer sequence (the pipeline's second
+halves) does not start at rest; it starts from the full sequence's rolled bias at
+its first sample, when the full sequence was registered (``sequences``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import torch
+
+from lbdu_gtsam.diagnose.residuals import InputModel, RawInputs
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.imu_model import BoundImuModel, bind, fixed_noise_psd
+from lbdu_gtsam.types import Sequence
+
+MODES = ("raw", "linear", "learned")
+
+
+class ModelInputs:
+    """Corrected inputs ``measure(u) - b[idx]`` and per-sample noise ``psd[idx]``.
+
+    ``measure`` maps raw ``[gyro rad/s, accel m/s^2]`` (..., 6) float64 to the
+    model's measurements, differentiably; ``b`` (N,6) the bias subtracted (or None),
+    ``psd`` (N,6) densities squared, (rad/s)^2/Hz and (m/s^2)^2/Hz.
+    """
+
+    def __init__(self, measure, b: np.ndarray | None, psd: np.ndarray) -> None:
+        self._measure = measure
+        self._b = None if b is None else torch.as_tensor(b, dtype=torch.float64)
+        self._psd = torch.as_tensor(psd, dtype=torch.float64)
+
+    def corrected(self, u: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
+        uc = self._measure(u)
+        return uc if self._b is None else uc - self._b[torch.as_tensor(idx)]
+
+    def noise_psd(self, idx: np.ndarray) -> torch.Tensor:
+        return self._psd[torch.as_tensor(idx)]
+
+
+def _in_dtype(module, dtype: torch.dtype):
+    """``module`` applied to float64 inputs in the model's dtype, result back in float64."""
+    return lambda u: module(u.to(dtype)).to(torch.float64)
+
+
+class ModelBinding:
+    """A :data:`~lbdu_gtsam.diagnose.pipeline.ModelFactory` for one model directory.
+
+    Binding is cached per sample array (the pipeline asks for the same sequence's
+    model once per window length), so the ODE rollout and the uncertainty net run
+    once per distinct sequence.
+    """
+
+    def __init__(self, model_dir: str | Path | None, mode: str = "learned",
+                 sequences: Iterable[Sequence] = ()) -> None:
+        if mode not in MODES:
+            raise DataError("--mode", f"expected one of {', '.join(MODES)}, got {mode!r}")
+        self.mode = mode
+        self.model = None
+        if mode != "raw":
+            if model_dir is None:
+                raise DataError("--mode", f"mode {mode!r} needs --model (a model directory)")
+            from lbdu_gtsam.model_dir import load_model
+            self.model = load_model(model_dir)
+            # Only the inputs are differentiated; the weights are constants here.
+            self.model.requires_grad_(False)
+        self._full = {s.name: s for s in sequences}
+        self._cache: dict[int, tuple[object, InputModel]] = {}
+        self._full_bias: dict[str, np.ndarray] = {}
+
+    def __call__(self, seq: Sequence) -> InputModel:
+        hit = self._cache.get(id(seq.imu))
+        if hit is None:
+            # The samples object is kept with the entry, so its id is never reused.
+            hit = (seq.imu, self._bind(seq))
+            self._cache[id(seq.imu)] = hit
+        return hit[1]
+
+    def _bind(self, seq: Sequence) -> InputModel:
+        if self.mode == "raw":
+            return RawInputs(seq.noise)
+        dtype = self.model.cfg.torch_dtype
+        if self.mode == "linear":
+            return ModelInputs(_in_dtype(self.model.linear, dtype), None,
+                               fixed_noise_psd(seq.noise, len(seq.imu)))
+        bound = self._bound(seq)
+        b = bound.bias.trajectory(self._b0(seq, bound))
+        return ModelInputs(_in_dtype(self.model.ode_measurements, dtype), b, bound.noise_psd)
+
+    def _bound(self, seq: Sequence) -> BoundImuModel:
+        return bind(seq.imu, self.model, bias="learned", noise="learned", noise_params=seq.noise)
+
+    def _b0(self, seq: Sequence, bound: BoundImuModel) -> np.ndarray:
+        from lbdu_gtsam.training.data import initial_bias
+
+        full = self._full.get(seq.name)
+        t_first = int(seq.imu.t_ns[0])
+        if full is None or int(full.imu.t_ns[0]) == t_first:
+            return initial_bias(bound.imu, seq.dataset)
+        k0 = int(np.searchsorted(full.imu.t_ns, t_first))
+        if k0 >= len(full.imu) or int(full.imu.t_ns[k0]) != t_first:
+            return initial_bias(bound.imu, seq.dataset)
+        if seq.name not in self._full_bias:
+            fb = self._bound(full)
+            self._full_bias[seq.name] = fb.bias.trajectory(initial_bias(fb.imu, full.dataset))
+        return self._full_bias[seq.name][k0]
