@@ -149,30 +149,43 @@ def test_recovers_from_a_raising_estimate(perfect, monkeypatch):
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
 
 
-def test_recovers_from_gtsam_indeterminant_system(perfect):
-    """A point variable no measurement determines makes iSAM2 itself throw
-    ``Indeterminate linear system`` (the 'landmark seen once' failure)."""
+def run_with_injected_factors(perfect, make_factors, at: int = 40):
+    """Run the smoother on ``perfect`` with the factors ``make_factors(vio, n)`` (graph,
+    values) handed to it just before keyframe ``at``; the result and the truth."""
     seq, tracks = perfect
     vio = FixedLagVio(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
                                         gt_start(seq), {"sigma_px": 0.05}))
     step = vio.step
 
-    def step_with_bad_landmark(n):
-        if n == 40:
-            g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
-            g.add(gtsam.BetweenFactorPoint3(L(0), L(1), np.zeros(3),
-                                            gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
-            v.insert(L(0), np.zeros(3))
-            v.insert(L(1), np.ones(3))
-            vio.add_factors(g, v)
+    def injecting_step(n):
+        if n == at:
+            vio.add_factors(*make_factors(vio, n))
         step(n)
 
-    vio.step = step_with_bad_landmark
-    res = vio.run()
+    vio.step = injecting_step
+    return vio.run(), seq
+
+
+def assert_one_reset_and_recovered(res, seq, reason: str) -> None:
     assert res.diagnostics["resets"] == 1
-    assert "Indeterminate linear system" in res.diagnostics["reset_reasons"][0]
+    assert reason in res.diagnostics["reset_reasons"][0]
     assert len(res.t_ns) == res.diagnostics["keyframes"]
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
+
+
+def test_recovers_from_gtsam_indeterminant_system(perfect):
+    """A point variable no measurement determines makes iSAM2 itself throw
+    ``Indeterminate linear system`` (the 'landmark seen once' failure)."""
+    def bad_landmark(vio, n):
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        g.add(gtsam.BetweenFactorPoint3(L(0), L(1), np.zeros(3),
+                                        gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+        v.insert(L(0), np.zeros(3))
+        v.insert(L(1), np.ones(3))
+        return g, v
+
+    assert_one_reset_and_recovered(*run_with_injected_factors(perfect, bad_landmark),
+                                   "Indeterminate linear system")
 
 
 def test_recovers_from_a_smart_factor_on_a_marginalized_key(perfect):
@@ -181,29 +194,18 @@ def test_recovers_from_a_smart_factor_on_a_marginalized_key(perfect):
     re-adding factors with in-window keys only) makes the update throw."""
     from gtsam.symbol_shorthand import X
 
-    seq, tracks = perfect
-    vio = FixedLagVio(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
-                                        gt_start(seq), {"sigma_px": 0.05}))
-    step = vio.step
+    def stale_smart_factor(vio, n):
+        assert not vio.smoother.calculateEstimate().exists(X(0))  # marginalized
+        f = gtsam.SmartProjectionPoseFactorCal3DS2(gtsam.noiseModel.Isotropic.Sigma(2, 1.0),
+                                                   gtsam.Cal3DS2())
+        f.add(np.array([0.01, 0.02]), X(0))
+        f.add(np.array([0.03, 0.01]), X(n - 1))
+        g = gtsam.NonlinearFactorGraph()
+        g.add(f)
+        return g, gtsam.Values()
 
-    def step_with_stale_smart_factor(n):
-        if n == 40:
-            assert not vio.smoother.calculateEstimate().exists(X(0))  # marginalized
-            f = gtsam.SmartProjectionPoseFactorCal3DS2(gtsam.noiseModel.Isotropic.Sigma(2, 1.0),
-                                                       gtsam.Cal3DS2())
-            f.add(np.array([0.01, 0.02]), X(0))
-            f.add(np.array([0.03, 0.01]), X(n - 1))
-            g = gtsam.NonlinearFactorGraph()
-            g.add(f)
-            vio.add_factors(g, gtsam.Values())
-        step(n)
-
-    vio.step = step_with_stale_smart_factor
-    res = vio.run()
-    assert res.diagnostics["resets"] == 1
-    assert '"x0", which does not exist' in res.diagnostics["reset_reasons"][0]
-    assert len(res.t_ns) == res.diagnostics["keyframes"]
-    assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
+    assert_one_reset_and_recovered(*run_with_injected_factors(perfect, stale_smart_factor),
+                                   '"x0", which does not exist')
 
 
 class PoisonedSmoother(FailingSmoother):
@@ -228,12 +230,16 @@ def all_finite(res) -> bool:
     return all(np.isfinite(a).all() for a in (res.p_WB, res.q_WB_wxyz, res.v_WB, res.b, p_s, q_s))
 
 
-def test_resets_on_a_non_finite_estimate(perfect, monkeypatch):
+def run_poisoned(perfect, monkeypatch, forever: bool):
     seq, tracks = perfect
-    FailingSmoother.calls, PoisonedSmoother.forever = 0, False
+    FailingSmoother.calls, PoisonedSmoother.forever = 0, forever
     monkeypatch.setattr(fixed_lag.gtsam, "IncrementalFixedLagSmoother", PoisonedSmoother)
-    res = run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
-                                         gt_start(seq), {"sigma_px": 0.05}))
+    return run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
+                                          gt_start(seq), {"sigma_px": 0.05})), seq
+
+
+def test_resets_on_a_non_finite_estimate(perfect, monkeypatch):
+    res, seq = run_poisoned(perfect, monkeypatch, forever=False)
     assert res.diagnostics["resets"] == 1
     assert "non-finite state" in res.diagnostics["reset_reasons"][0]
     assert res.diagnostics["dead_reckoned_keyframes"] == []
@@ -242,11 +248,7 @@ def test_resets_on_a_non_finite_estimate(perfect, monkeypatch):
 
 
 def test_dead_reckons_when_no_window_can_be_started(perfect, monkeypatch):
-    seq, tracks = perfect
-    FailingSmoother.calls, PoisonedSmoother.forever = 0, True
-    monkeypatch.setattr(fixed_lag.gtsam, "IncrementalFixedLagSmoother", PoisonedSmoother)
-    res = run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
-                                         gt_start(seq), {"sigma_px": 0.05}))
+    res, seq = run_poisoned(perfect, monkeypatch, forever=True)
     K = res.diagnostics["keyframes"]
     dead = res.diagnostics["dead_reckoned_keyframes"]
     # One estimate per update (no extra iterations), the first keyframe 0's: from
