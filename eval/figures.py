@@ -6,7 +6,7 @@ cell series. Times are seconds from the sequence start.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -137,37 +137,13 @@ def outage_summary(durations: Sequence[str], ape: Mapping, recovery: Mapping,
     return save(fig, stem)
 
 
-def bias_tracks(t_s: np.ndarray, est: Mapping[str, tuple[np.ndarray, np.ndarray]],
-                b_gt: np.ndarray | None, stem: Path, title: str = "") -> list[Path]:
-    """Estimated biases ``{label: (t_s, b (M,6))}`` against the ground-truth bias (M,6) if any."""
+def _six_panels(draw: Callable, names: Sequence[str], stem: Path, title: str) -> list[Path]:
+    """A 2x3 grid over time, one panel per component ``i`` of a 6-vector: ``draw(ax, i)``
+    plots it, titled ``names[i]``; the legend goes in the first panel."""
     fig = _figure(9.0, 4.8)
     axes = fig.subplots(2, 3, sharex=True)
-    names = ["b_gx", "b_gy", "b_gz", "b_ax", "b_ay", "b_az"]
     for i, ax in enumerate(axes.flat):
-        if b_gt is not None:
-            ax.plot(t_s, b_gt[:, i], color="k", lw=1.0, label="ground truth")
-        for n, (label, (t, b)) in enumerate(est.items()):
-            ax.plot(t, b[:, i], lw=0.8, color=f"C{n}", label=label)
-        ax.set_title(names[i] + (" (rad/s)" if i < 3 else " (m/s²)"), fontsize=8)
-        ax.grid(alpha=0.3)
-    axes[0, 0].legend(frameon=False, fontsize=7)
-    for ax in axes[1]:
-        ax.set_xlabel("time (s)")
-    fig.suptitle(title, fontsize=9)
-    return save(fig, stem)
-
-
-def sigma_vs_error(t_s: np.ndarray, err: np.ndarray, sigma: np.ndarray, stem: Path,
-                   title: str = "") -> list[Path]:
-    """Unaligned errors (M,6) = [dtheta (rad), dp (m)] per axis inside the predicted ±3 sigma."""
-    fig = _figure(9.0, 4.8)
-    axes = fig.subplots(2, 3, sharex=True)
-    names = ["dθx (deg)", "dθy (deg)", "dθz (deg)", "dpx (m)", "dpy (m)", "dpz (m)"]
-    scale = np.r_[np.full(3, np.degrees(1.0)), np.ones(3)]
-    for i, ax in enumerate(axes.flat):
-        s = 3 * sigma[:, i] * scale[i]
-        ax.fill_between(t_s, -s, s, color="C0", alpha=0.25, lw=0, label="±3σ predicted")
-        ax.plot(t_s, err[:, i] * scale[i], color="C3", lw=0.8, label="actual error")
+        draw(ax, i)
         ax.set_title(names[i], fontsize=8)
         ax.grid(alpha=0.3)
     axes[0, 0].legend(frameon=False, fontsize=7)
@@ -175,6 +151,33 @@ def sigma_vs_error(t_s: np.ndarray, err: np.ndarray, sigma: np.ndarray, stem: Pa
         ax.set_xlabel("time (s)")
     fig.suptitle(title, fontsize=9)
     return save(fig, stem)
+
+
+def bias_tracks(t_s: np.ndarray, est: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                b_gt: np.ndarray | None, stem: Path, title: str = "") -> list[Path]:
+    """Estimated biases ``{label: (t_s, b (M,6))}`` against the ground-truth bias (M,6) if any."""
+    def draw(ax, i: int) -> None:
+        if b_gt is not None:
+            ax.plot(t_s, b_gt[:, i], color="k", lw=1.0, label="ground truth")
+        for n, (label, (t, b)) in enumerate(est.items()):
+            ax.plot(t, b[:, i], lw=0.8, color=f"C{n}", label=label)
+
+    names = [f"b_g{c} (rad/s)" for c in "xyz"] + [f"b_a{c} (m/s²)" for c in "xyz"]
+    return _six_panels(draw, names, stem, title)
+
+
+def sigma_vs_error(t_s: np.ndarray, err: np.ndarray, sigma: np.ndarray, stem: Path,
+                   title: str = "") -> list[Path]:
+    """Unaligned errors (M,6) = [dtheta (rad), dp (m)] per axis inside the predicted ±3 sigma."""
+    scale = np.r_[np.full(3, np.degrees(1.0)), np.ones(3)]
+
+    def draw(ax, i: int) -> None:
+        s = 3 * sigma[:, i] * scale[i]
+        ax.fill_between(t_s, -s, s, color="C0", alpha=0.25, lw=0, label="±3σ predicted")
+        ax.plot(t_s, err[:, i] * scale[i], color="C3", lw=0.8, label="actual error")
+
+    names = [f"dθ{c} (deg)" for c in "xyz"] + [f"dp{c} (m)" for c in "xyz"]
+    return _six_panels(draw, names, stem, title)
 
 
 def nees_over_time(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], stem: Path, *,

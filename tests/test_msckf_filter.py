@@ -282,7 +282,7 @@ def test_planted_pixel_offsets_give_a_large_statistic_and_are_rejected():
 def test_zero_velocity_updates_hold_the_still_start():
     """``lbdu simulate`` stands still for its first ~2.6 s; the initial state has a
     zero bias (a static alignment's), so the IMU alone drifts there. The rest test
-    fires on (nearly) every still frame after its first ``zupt_frames``, and the
+    fires on (nearly) every still frame after its first ``rest.frames``, and the
     zero-velocity updates keep the error over the rest to a fraction of the drift."""
     seq = simulate(None, "euroc-like", duration_s=6.0, seed=3)
     tracks = simulate_tracks(seq, seed=0, config=SynthConfig(pixel_sigma_px=0.3))
@@ -293,7 +293,7 @@ def test_zero_velocity_updates_hold_the_still_start():
             for name, opts in (("with", {}), ("without", {"zupt_disparity_px": 0.0}))}
     gt = seq.gt.interpolate(runs["with"].t_ns)
     still = np.linalg.norm(gt.v_WB, axis=1) < 1e-6
-    n_rest = still.sum() - MsckfOptions().zupt_frames
+    n_rest = still.sum() - MsckfOptions().rest.frames
     assert runs["without"].diagnostics["zero_velocity_updates"] == 0
     assert 0.8 * n_rest <= runs["with"].diagnostics["zero_velocity_updates"] <= n_rest + 5
     err = {k: np.linalg.norm(r.p_WB - gt.p_WB, axis=1)[still] for k, r in runs.items()}

@@ -37,7 +37,7 @@ def test_rest_factors_are_gtsams_own_with_the_stated_sigmas():
     assert len(rest_factors(4, False, opts)) == 1
     assert len(rest_factors(4, True, GraphOptions(zupt_between=False))) == 1
     v = gtsam.Values()
-    v.insert(V(4), np.array([opts.zupt_sigma_mps, 0.0, 0.0]))
+    v.insert(V(4), np.array([opts.rest.sigma_mps, 0.0, 0.0]))
     T = gtsam.Pose3(gtsam.Rot3.Rz(opts.zupt_rot_rad), np.array([0.0, 2 * opts.zupt_pos_m, 0.0]))
     v.insert(X(3), T)
     v.insert(X(4), T.compose(gtsam.Pose3(gtsam.Rot3.Rz(opts.zupt_rot_rad), np.zeros(3))))

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lbdu_gtsam.msckf import MsckfOptions
 from lbdu_gtsam.sim.simulate import simulate
-from lbdu_gtsam.vision.motion import (at_rest, matched_observations, rest_frames,
+from lbdu_gtsam.smoother.graph import GraphOptions
+from lbdu_gtsam.vision.motion import (RestOptions, at_rest, matched_observations, rest_frames,
                                       rest_threshold_px)
 from lbdu_gtsam.vision.synth import SynthConfig, simulate_tracks
 from lbdu_gtsam.vision.tracks import FeatureTracks
@@ -39,9 +41,10 @@ def test_median_displacement_against_the_threshold(shift_px, expected):
 
 def test_too_few_tracks_are_not_rest():
     then, now = shifted(9, 0.0)
-    assert not at_rest(then, now, FX, sigma_px=1.0, min_tracks=10)
-    assert at_rest(then, now, FX, sigma_px=1.0, min_tracks=9)
-    assert not at_rest(np.zeros((0, 2)), np.zeros((0, 2)), FX, sigma_px=1.0, min_tracks=0)
+    assert not at_rest(then, now, FX, sigma_px=1.0, rest=RestOptions(min_tracks=10))
+    assert at_rest(then, now, FX, sigma_px=1.0, rest=RestOptions(min_tracks=9))
+    assert not at_rest(np.zeros((0, 2)), np.zeros((0, 2)), FX, sigma_px=1.0,
+                   rest=RestOptions(min_tracks=0))
 
 
 def test_observations_are_matched_by_track_id():
@@ -67,3 +70,12 @@ def test_fires_only_while_the_simulated_platform_stands_still():
     still[:5] = False
     assert rest[still].mean() > 0.9
     assert not rest[:5].any()
+
+
+def test_both_estimators_read_the_same_zupt_options():
+    options = {"zupt_frames": 12, "zupt_sigma_mps": 0.05, "zupt_between": False, "sigma_px": 0.7}
+    expected = RestOptions(frames=12, sigma_mps=0.05)
+    msckf, graph = MsckfOptions.from_dict(options), GraphOptions.from_options(options)
+    assert msckf.rest == graph.rest == expected
+    assert msckf.sigma_px == graph.sigma_px == 0.7 and graph.zupt_between is False
+    assert not RestOptions.from_options({"zupt_disparity_px": 0.0}).enabled

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, Innovations
 from lbdu_gtsam.msckf import update as upd
 from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise, transition
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
-from lbdu_gtsam.vision.motion import at_rest
+from lbdu_gtsam.vision.motion import RestOptions, at_rest
 
 
 @dataclass(frozen=True)
@@ -41,12 +41,10 @@ class MsckfOptions:
     one update, longest tracks first (as OpenVINS' ``max_msckf_in_update``);
     ``init_sigma`` initial std of ``[theta rad, v m/s, p m, b_g rad/s, b_a m/s^2]``; ``imu_gap_factor``: an IMU interval longer than this times the
     median is reported as a gap (it is still integrated). Zero-velocity update:
-    when the median displacement of the features over ``zupt_frames`` frames is
-    below ``max(zupt_disparity_px, 2 sigma_px)`` (over at least ``zupt_min_tracks``
-    tracks: :func:`lbdu_gtsam.vision.motion.at_rest`, shared with the smoother),
-    the camera is taken to be at rest and ``v = 0`` is applied with std ``zupt_sigma_mps``; at
-    rest the features have no parallax, so without it the filter would drift on
-    the IMU alone (EuRoC starts with seconds standing still). ``store_cov`` keeps the
+    when the camera is at rest by ``rest`` (:class:`~lbdu_gtsam.vision.motion.RestOptions`,
+    shared with the smoother, options ``zupt_*``), ``v = 0`` is applied with std
+    ``rest.sigma_mps``; at rest the features have no parallax, so without it the
+    filter would drift on the IMU alone (EuRoC starts with seconds standing still). ``store_cov`` keeps the
     full 15x15 IMU covariance per output in ``diagnostics['P_imu']`` (for NEES).
     """
 
@@ -57,19 +55,16 @@ class MsckfOptions:
     chi2_gate: bool = True
     init_sigma: tuple[float, float, float, float, float] = (0.01, 0.05, 0.01, 0.01, 0.1)
     imu_gap_factor: float = 2.5
-    zupt_disparity_px: float = 0.5
-    zupt_min_tracks: int = 10
-    zupt_frames: int = 5
-    zupt_sigma_mps: float = 0.01
+    rest: RestOptions = field(default_factory=RestOptions)
     store_cov: bool = False
 
     @classmethod
     def from_dict(cls, options: dict) -> "MsckfOptions":
-        names = {f.name for f in fields(cls)}
+        names = {f.name for f in fields(cls)} - {"rest"}
         kw = {k: v for k, v in options.items() if k in names}
         if "init_sigma" in kw:
             kw["init_sigma"] = tuple(float(s) for s in kw["init_sigma"])
-        return cls(**kw)
+        return cls(rest=RestOptions.from_options(options), **kw)
 
 
 class _Timer:
@@ -227,7 +222,7 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
     end_ns = min(prop.end_ns, int(problem.options.get("end_ns", prop.end_ns)))
     frames = _frames(problem, prop.now, end_ns)
     obs = (_Observations(problem.tracks, [fi for fi, _ in frames if fi >= 0], whitener,
-                         opts.zupt_frames) if problem.tracks is not None else None)
+                         opts.rest.frames) if problem.tracks is not None else None)
     timer.add("update", t_start)
     tests: list[tuple] = []   # per update: (t_ns, track ids, chi2, dof, accepted)
     diag = {"imu_gaps": n_gaps, "nan_observations": 0, "duplicate_observations": 0,
@@ -242,8 +237,8 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
         if fi >= 0:
             t0 = time.perf_counter()
             obs.add(fi, clone_id, diag)
-            if opts.zupt_disparity_px > 0 and obs.at_rest(clone_id, fx, opts):
-                _zero_velocity_update(state, opts.zupt_sigma_mps ** 2, diag)
+            if opts.rest.enabled and obs.at_rest(clone_id, fx, opts):
+                _zero_velocity_update(state, opts.rest.sigma_mps ** 2, diag)
             tids, selected = obs.select(state, clone_id, opts, diag)
             test = _update(state, tids, obs.gather(selected), T_BC, opts, diag) if tids else None
             if test is not None:
@@ -350,16 +345,15 @@ class _Observations:
 
     def at_rest(self, clone_id: int, fx: float, opts: MsckfOptions) -> bool:
         """:func:`~lbdu_gtsam.vision.motion.at_rest` on the tracks seen now and
-        ``zupt_frames`` frames ago (since their last update)."""
-        past = clone_id - opts.zupt_frames
+        ``rest.frames`` frames ago (since their last update)."""
+        past = clone_id - opts.rest.frames
         ids, rows = self.recent[clone_id]
         ids_then, rows_then = self.recent.get(past, (ids[:0], rows[:0]))
         _, i, j = np.intersect1d(ids, ids_then, assume_unique=True, return_indices=True)
         # Seen then and now, and not used in between: one list since ``past``.
         same = [n for n, tid in enumerate(ids[i].tolist()) if self.pending[tid][0][0] <= past]
         return at_rest(self.table[rows_then[j[same]], 1:3], self.table[rows[i[same]], 1:3], fx,
-                       sigma_px=opts.sigma_px, min_disparity_px=opts.zupt_disparity_px,
-                       min_tracks=opts.zupt_min_tracks)
+                       sigma_px=opts.sigma_px, rest=opts.rest)
 
     def select(self, state: MsckfState, clone_id: int, opts: MsckfOptions,
                diag: dict) -> tuple[list[int], list[list[tuple[int, int]]]]:

@@ -18,8 +18,8 @@ Vision: one ``SmartProjectionPoseFactorCal3DS2`` per track segment
 outlier threshold (stated in px) are divided by the camera's fx.
 
 Rest (:func:`rest_factors`): at a keyframe whose camera frame is at rest by the
-MSCKF's test (:func:`lbdu_gtsam.vision.motion.at_rest`, options ``zupt_*``) the
-features have no parallax, the smart factors are degenerate and the IMU alone
+MSCKF's test and settings (:class:`lbdu_gtsam.vision.motion.RestOptions`, options
+``zupt_*``) the features have no parallax, the smart factors are degenerate and the IMU alone
 would drift (EuRoC V1_01 stands still for its first 4.7 s). There ``V(n)`` gets a
 zero prior and, when keyframe ``n-1`` is at rest too, ``X(n-1), X(n)`` an identity
 ``BetweenFactorPose3``: it also pins the gyro bias, which a zero velocity does not
@@ -28,7 +28,7 @@ observe.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -42,7 +42,7 @@ from lbdu_gtsam.factors.preintegration import (combined_params, from_gtsam_bias,
                                                imu_segments, preintegrate, to_gtsam_bias,
                                                to_gtsam_order)
 from lbdu_gtsam.imu_model import BoundImuModel, RandomWalkBias
-from lbdu_gtsam.vision.motion import rest_frames
+from lbdu_gtsam.vision.motion import RestOptions, rest_frames
 from lbdu_gtsam.vision.tracks import FeatureTracks
 
 IMU_FACTORS = ("auto", "learned", "native", "combined")
@@ -89,18 +89,15 @@ class GraphOptions:
     prior_vel_mps: float = 0.05
     prior_gyro_bias_radps: float = 5e-3
     prior_accel_bias_mps2: float = 0.1
-    # Rest detection, the MSCKF's settings and names (``MsckfOptions``; 0 px: off).
-    # 0.01 m/s is the MSCKF's ZUPT std; 1 mm / 1 mrad per keyframe interval (0.2 s)
+    # Rest detection and the V(n) = 0 std (0.01 m/s): the MSCKF's ZUPT settings.
+    # Between two keyframes at rest, 1 mm / 1 mrad per keyframe interval (0.2 s)
     # is the no-motion pose change allowed: the displacement a 0.01 m/s velocity
     # error gives over 0.2 s, and a rotation ~10x what the gyro's white noise gives
     # there (so the IMU factor, not this one, sets the rotation and the factor pins
     # the gyro bias to the mean rate at rest). Both stay well below what the detector
     # can miss (2 px over 5 frames at fx = 458: ~4 mrad, or ~5 cm/s at 3 m depth);
     # so a start of motion called rest costs at most that much.
-    zupt_disparity_px: float = 0.5
-    zupt_min_tracks: int = 10
-    zupt_frames: int = 5
-    zupt_sigma_mps: float = 0.01
+    rest: RestOptions = field(default_factory=RestOptions)
     zupt_between: bool = True
     zupt_rot_rad: float = 1e-3
     zupt_pos_m: float = 1e-3
@@ -113,8 +110,9 @@ class GraphOptions:
 
     @classmethod
     def from_options(cls, options: dict) -> "GraphOptions":
-        known = {k: v for k, v in options.items() if k in cls.__dataclass_fields__}
-        opts = cls(**known)
+        known = {k: v for k, v in options.items() if k in cls.__dataclass_fields__
+                 and k != "rest"}
+        opts = cls(rest=RestOptions.from_options(options), **known)
         if opts.imu_factor not in IMU_FACTORS:
             raise DataError("options", f"imu_factor must be one of {IMU_FACTORS}, "
                             f"got {opts.imu_factor!r}", field="imu_factor")
@@ -245,13 +243,11 @@ def prior_factors(n: int, nav: gtsam.NavState, b: gtsam.imuBias.ConstantBias,
 def rest_keyframes(tracks: FeatureTracks | None, frame_kf: np.ndarray, K: int, fx: float,
                    opts: GraphOptions) -> np.ndarray:
     """(K,) bool: keyframe at rest (its camera frame passes the rest test against the
-    frame ``zupt_frames`` before it); IMU-only keyframes never are."""
+    frame ``rest.frames`` before it); IMU-only keyframes never are."""
     rest = np.zeros(K, dtype=bool)
-    if tracks is None or not tracks.num_obs or opts.zupt_disparity_px <= 0:
+    if tracks is None or not tracks.num_obs or not opts.rest.enabled:
         return rest
-    at_rest = rest_frames(tracks, fx, frames=opts.zupt_frames, sigma_px=opts.sigma_px,
-                          min_disparity_px=opts.zupt_disparity_px,
-                          min_tracks=opts.zupt_min_tracks)
+    at_rest = rest_frames(tracks, fx, sigma_px=opts.sigma_px, rest=opts.rest)
     f = np.nonzero(frame_kf >= 0)[0]
     rest[frame_kf[f]] = at_rest[f]
     return rest
@@ -261,7 +257,7 @@ def rest_factors(n: int, previous_at_rest: bool, opts: GraphOptions) -> list:
     """Keyframe ``n`` at rest: ``V(n) = 0`` and, with ``previous_at_rest`` (keyframe
     ``n-1`` at rest and in the graph), no motion from ``X(n-1)`` to ``X(n)``."""
     out = [gtsam.PriorFactorVector(V(n), np.zeros(3),
-                                   gtsam.noiseModel.Isotropic.Sigma(3, opts.zupt_sigma_mps))]
+                                   gtsam.noiseModel.Isotropic.Sigma(3, opts.rest.sigma_mps))]
     if previous_at_rest and opts.zupt_between:
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, opts.zupt_rot_rad),
                                                        np.full(3, opts.zupt_pos_m)])

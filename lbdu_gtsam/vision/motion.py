@@ -2,9 +2,10 @@
 
 At rest the features do not move in the image, so they have no parallax: the
 vision factors are degenerate and the estimate would drift on the IMU alone.
-Both estimators then apply a zero-velocity constraint. The test: the median
-displacement of the features seen in two frames (``zupt_frames`` apart) is
-below ``max(min_disparity_px, 2 sigma_px)``. Pixel noise alone moves a static
+Both estimators then apply a zero-velocity constraint, with the settings of
+:class:`RestOptions`. The test: the median displacement of the features seen in
+two frames (``RestOptions.frames`` apart) is below
+``max(RestOptions.disparity_px, 2 sigma_px)``. Pixel noise alone moves a static
 feature by a median of ``sqrt(2) sqrt(2 ln 2) sigma_px = 1.67 sigma_px`` (the
 norm of the difference of two noisy positions, Rayleigh distributed), while
 motion accumulates over the frames.
@@ -15,9 +16,40 @@ stated in pixels through ``fx`` (so radtan and equidistant cameras share one tes
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+
 import numpy as np
 
 from lbdu_gtsam.vision.tracks import FeatureTracks
+
+OPTION_PREFIX = "zupt_"   # RestOptions' fields as ``problem.options`` keys
+
+
+@dataclass(frozen=True)
+class RestOptions:
+    """Rest test and zero-velocity constraint, one set for both estimators.
+
+    ``frames``: frames between the two compared; ``disparity_px``: floor of the
+    threshold in px (0: rest detection off); ``min_tracks``: tracks seen in both
+    frames needed to call rest; ``sigma_mps``: std (m/s) of the ``v = 0`` constraint.
+    In ``problem.options`` each is ``zupt_<field>`` (``{"zupt_frames": 12}``).
+    """
+
+    frames: int = 5
+    disparity_px: float = 0.5
+    min_tracks: int = 10
+    sigma_mps: float = 0.01
+
+    @classmethod
+    def from_options(cls, options: Mapping) -> "RestOptions":
+        """The ``zupt_<field>`` keys of ``options``; other keys are the estimator's."""
+        return cls(**{f.name: options[OPTION_PREFIX + f.name] for f in fields(cls)
+                      if OPTION_PREFIX + f.name in options})
+
+    @property
+    def enabled(self) -> bool:
+        return self.disparity_px > 0
 
 
 def rest_threshold_px(sigma_px: float, min_disparity_px: float) -> float:
@@ -26,15 +58,15 @@ def rest_threshold_px(sigma_px: float, min_disparity_px: float) -> float:
 
 
 def at_rest(xy_then: np.ndarray, xy_now: np.ndarray, fx: float, *, sigma_px: float,
-            min_disparity_px: float = 0.5, min_tracks: int = 10) -> bool:
+            rest: RestOptions = RestOptions()) -> bool:
     """Whether the features (rows matched by track: ``xy_then[i]`` and ``xy_now[i]``
     are one track, (N,2) normalized coordinates) moved by a median of less than
-    :func:`rest_threshold_px` pixels, over at least ``min_tracks`` tracks."""
+    :func:`rest_threshold_px` pixels, over at least ``rest.min_tracks`` tracks."""
     xy_then, xy_now = np.asarray(xy_then, dtype=float), np.asarray(xy_now, dtype=float)
-    if len(xy_now) < min_tracks or not len(xy_now):
+    if len(xy_now) < rest.min_tracks or not len(xy_now):
         return False
     d = np.hypot(xy_now[:, 0] - xy_then[:, 0], xy_now[:, 1] - xy_then[:, 1])
-    return float(np.median(d)) * fx < rest_threshold_px(sigma_px, min_disparity_px)
+    return float(np.median(d)) * fx < rest_threshold_px(sigma_px, rest.disparity_px)
 
 
 def matched_observations(tracks: FeatureTracks, frame_then: int, frame_now: int,
@@ -51,15 +83,14 @@ def matched_observations(tracks: FeatureTracks, frame_then: int, frame_now: int,
     return tracks.xy_norm[a][ia], tracks.xy_norm[b][ib]
 
 
-def rest_frames(tracks: FeatureTracks, fx: float, *, frames: int = 5, sigma_px: float = 1.0,
-                min_disparity_px: float = 0.5, min_tracks: int = 10) -> np.ndarray:
-    """(F,) bool: frame ``f`` is at rest by :func:`at_rest` against frame ``f - frames``
-    (False for the first ``frames`` frames, which have no such frame). Causal: frame
-    ``f``'s answer uses only frames up to ``f``."""
+def rest_frames(tracks: FeatureTracks, fx: float, *, sigma_px: float = 1.0,
+                rest: RestOptions = RestOptions()) -> np.ndarray:
+    """(F,) bool: frame ``f`` is at rest by :func:`at_rest` against frame
+    ``f - rest.frames`` (False for the first ``rest.frames`` frames, which have no
+    such frame). Causal: frame ``f``'s answer uses only frames up to ``f``."""
     offsets = tracks.frame_slices()
     out = np.zeros(tracks.num_frames, dtype=bool)
-    for f in range(frames, tracks.num_frames):
-        xy_then, xy_now = matched_observations(tracks, f - frames, f, offsets)
-        out[f] = at_rest(xy_then, xy_now, fx, sigma_px=sigma_px,
-                         min_disparity_px=min_disparity_px, min_tracks=min_tracks)
+    for f in range(rest.frames, tracks.num_frames):
+        xy_then, xy_now = matched_observations(tracks, f - rest.frames, f, offsets)
+        out[f] = at_rest(xy_then, xy_now, fx, sigma_px=sigma_px, rest=rest)
     return out
