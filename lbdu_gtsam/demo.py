@@ -107,9 +107,14 @@ def run_demo(out: Path, data: Path | None = None, quick: bool = False,
     if plan.epochs is not None:
         preset = dataclasses.replace(preset, epochs=plan.epochs, noise_epochs=plan.epochs)
     model_dir = out / "model"
+    # The simulator's IMU has no scale or misalignment (none is planted in training), so
+    # the demo trains the paper's form, the ODE on the raw samples. Measured with the
+    # Linear front end instead (`lbdu train`'s default): MSCKF Learned+Learned 0.951 m APE
+    # through the outage, against 1.035 m for Raw+Fixed.
     train([prepare(s) for s in train_seqs], model_dir, stages=["gyro", "accel", "noise"],
           preset=preset, noise=train_seqs[0].noise, dataset=dataset, progress=progress,
-          meta={"demo": True, "data": str(data) if data else "simulated"})
+          meta={"demo": True, "data": str(data) if data else "simulated"},
+          ode_input="raw" if data is None else "linear")
     clock["train_s"] = time.perf_counter() - t
 
     outage = (plan.outage_start_s, plan.outage_s)
