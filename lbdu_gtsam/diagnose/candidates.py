@@ -60,17 +60,23 @@ class InputData:
 
     @classmethod
     def from_imu(cls, imu: ImuSamples, R_WB: np.ndarray) -> "InputData":
-        dt = float(np.median(np.diff(imu.t_ns))) * 1e-9
-        win = max(5, 2 * int(round(0.5 * SMOOTH_S / dt)) + 1)
+        return cls(imu, seconds(imu.t_ns, int(imu.t_ns[0])), _smooth(imu.gyro_radps, imu.t_ns),
+                   _smooth(imu.accel_mps2, imu.t_ns), R_WB)
 
-        def smooth(x: np.ndarray) -> np.ndarray:
-            return savgol_filter(x, win, 3, axis=0, mode="interp") if len(x) > win else x
-        return cls(imu, seconds(imu.t_ns, int(imu.t_ns[0])), smooth(imu.gyro_radps),
-                   smooth(imu.accel_mps2), R_WB)
+    def smooth(self, x: np.ndarray) -> np.ndarray:
+        """``x`` (N,...) sampled at the IMU stamps, smoothed like ``gyro``/``accel``."""
+        return _smooth(x, self.imu.t_ns)
 
     def rate(self, x: np.ndarray) -> np.ndarray:
         """Time derivative of a sampled signal by central differences, per second."""
         return np.gradient(x, self.t_s, axis=0)
+
+
+def _smooth(x: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
+    """Cubic Savitzky-Golay smoothing over ``SMOOTH_S`` along axis 0."""
+    dt = float(np.median(np.diff(t_ns))) * 1e-9
+    win = max(5, 2 * int(round(0.5 * SMOOTH_S / dt)) + 1)
+    return savgol_filter(x, win, 3, axis=0, mode="interp") if len(x) > win else x
 
 
 class Candidate:
@@ -166,10 +172,13 @@ class GyroGSensitivity(Candidate):
 @register
 class AccelNonlinearity(Candidate):
     name, labels, unit = "accel_nonlinearity", AXES, "1/(m/s^2)"
-    doc = "accel_i += k_i accel_i^2"
+    doc = "accel_i += k_i accel_i^2 (of the raw samples, vibration included)"
 
     def directions(self, d: InputData) -> np.ndarray:
-        return _per_axis(d.accel ** 2, 3)
+        # The smoothed square, not the square of the smoothed signal: the term also
+        # rectifies the vibration (a slowly varying bias k <v^2>). On EuRoC MH_05
+        # the vibration power (0.2-0.8 (m/s^2)^2) rivals the horizontal motion's.
+        return _per_axis(d.smooth(d.imu.accel_mps2 ** 2), 3)
 
 
 @register

@@ -7,9 +7,10 @@
    become an :class:`ImuCalibration`.
 3. Evaluate on held-out data only (the data sequences when ``train`` is given,
    else the second halves): open-loop AOE/APE over fixed horizons, before and
-   after the fix. In both cases the per-segment bias is re-estimated on the
-   evaluated data (it is a nuisance an estimator tracks online), so the numbers
-   compare the calibration alone.
+   after the fix (its sample terms applied to the samples, a fitted
+   ``gravity_magnitude`` as the integration's gravity). In both cases the
+   per-segment bias is re-estimated on the evaluated data (it is a nuisance an
+   estimator tracks online), so the numbers compare the calibration alone.
 4. With vision (``vio``, an :class:`~lbdu_gtsam.diagnose.innovations.Estimators`):
    the estimators' consistency on the whole data sequences (without the fix), and
    ``before_after_vio``: each estimator on the same held-out data twice, the IMU as
@@ -36,7 +37,7 @@ from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, win
                                            window_starts)
 from lbdu_gtsam.diagnose.trace import (TraceProblem, default_candidates, segment_biases,
                                        seq_windows, stack)
-from lbdu_gtsam.types import Sequence
+from lbdu_gtsam.types import GRAVITY_MPS2, Sequence
 
 if TYPE_CHECKING:
     from lbdu_gtsam.diagnose.innovations import Estimators
@@ -76,12 +77,13 @@ def with_imu(seq: Sequence, calib: ImuCalibration | None, span: tuple[int, int] 
     return dataclasses.replace(seq, imu=imu)
 
 
-def trace(seqs: list[Sequence], opts: Options = Options(), model: ModelFactory = raw_model
-          ) -> tuple[TraceProblem, Selection]:
-    """Stacked tracing problem of ``seqs`` and its forward selection."""
+def trace(seqs: list[Sequence], opts: Options = Options(), model: ModelFactory = raw_model,
+          gravity: float = GRAVITY_MPS2) -> tuple[TraceProblem, Selection]:
+    """Stacked tracing problem of ``seqs`` and its forward selection; ``gravity``
+    (m/s^2) the magnitude the residuals integrate with."""
     cands = default_candidates(None if opts.candidates is None else list(opts.candidates))
-    wins = [seq_windows(s, model(s), _steps(s, opts.trace_window_s), opts.segment_s, cands)
-            for s in seqs]
+    wins = [seq_windows(s, model(s), _steps(s, opts.trace_window_s), opts.segment_s, cands,
+                        gravity=gravity) for s in seqs]
     problem = stack(wins, cands)
     return problem, forward_select(problem.design, opts.alpha, opts.max_effects)
 
@@ -119,14 +121,16 @@ def _windows(seq: Sequence, window_s: float) -> tuple[np.ndarray, int]:
 
 
 def open_loop_errors(seq: Sequence, horizon_s: float, bias: SegmentBias,
-                     model: ModelFactory = raw_model) -> dict:
+                     model: ModelFactory = raw_model, gravity: float = GRAVITY_MPS2) -> dict:
     """RMS end-of-horizon errors of open-loop integration from the ground-truth state,
-    with the per-segment bias: ``aoe_deg`` (|e_R|), ``ape_m`` (|e_p|), ``n`` windows."""
+    with the per-segment bias and ``gravity`` (m/s^2): ``aoe_deg`` (|e_R|), ``ape_m``
+    (|e_p|), ``n`` windows."""
     m = model(seq)
     starts, L = _windows(seq, horizon_s)
     gt = gt_at_imu(seq)
     t0 = (seq.imu.t_ns[starts] - seq.t0_ns) * 1e-9
-    wr = window_residuals(seq, gt, starts, L, m, bias=bias.at(seq.name, t0), with_cov=False)
+    wr = window_residuals(seq, gt, starts, L, m, bias=bias.at(seq.name, t0), with_cov=False,
+                          gravity=gravity)
     return {"aoe_deg": float(np.degrees(np.sqrt(np.mean(np.sum(wr.r[:, :3] ** 2, 1))))),
             "ape_m": float(np.sqrt(np.mean(np.sum(wr.r[:, 6:] ** 2, 1)))), "n": len(starts)}
 
@@ -252,7 +256,8 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
     bias_data = SegmentBias(problem, Selection(), opts.segment_s)
     no_effect = Options(**{**dataclasses.asdict(opts), "candidates": ()})
     p_before = trace(eval_seqs, no_effect, model)[0]
-    p_after = trace(after_seqs, opts, model)[0]
+    # The fitted gravity is not a property of the samples: the after-side integrates with it.
+    p_after = trace(after_seqs, opts, model, calib.gravity_mps2)[0]
     bias_before = SegmentBias(p_before, Selection(), opts.segment_s)
     bias_after = SegmentBias(p_after, Selection(), opts.segment_s)
     before_after = []
@@ -260,7 +265,8 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
         for h in opts.horizons_s:
             before_after.append({"sequence": sb.name, "horizon_s": h,
                                  "before": open_loop_errors(sb, h, bias_before, model),
-                                 "after": open_loop_errors(sa, h, bias_after, model)})
+                                 "after": open_loop_errors(sa, h, bias_after, model,
+                                                          calib.gravity_mps2)})
     st_before = [residual_statistics(data, w, bias_data, model) for w in opts.stat_windows_s]
     st_trace = residual_statistics(data, opts.trace_window_s, bias_data, model)
     # Residual structure left after the fix, at the trace window, on the held-out data.

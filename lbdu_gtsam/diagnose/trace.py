@@ -27,7 +27,7 @@ from lbdu_gtsam.diagnose.candidates import CANDIDATES, Candidate, InputData
 from lbdu_gtsam.diagnose.regression import Design, hac_fit
 from lbdu_gtsam.diagnose.residuals import (GtAtImu, InputModel, gt_at_imu, input_jacobian,
                                            window_starts)
-from lbdu_gtsam.types import ImuSamples, Sequence, seconds
+from lbdu_gtsam.types import GRAVITY_MPS2, ImuSamples, Sequence, seconds
 
 COMPONENTS = (0, 1, 2, 6, 7, 8)  # e_R xyz, e_p xyz in [e_R, e_v, e_p]
 POSITION = (3, 4, 5)  # where e_p sits in COMPONENTS
@@ -65,15 +65,17 @@ class TraceProblem:
 
 def seq_windows(seq: Sequence, model: InputModel, length: int, segment_s: float,
                 candidates: dict[str, Candidate], gt: GtAtImu | None = None,
-                span: tuple[int, int] | None = None) -> SeqWindows:
-    """Windows of ``length`` steps over ``span`` (sample index range) of ``seq``."""
+                span: tuple[int, int] | None = None,
+                gravity: float = GRAVITY_MPS2) -> SeqWindows:
+    """Windows of ``length`` steps over ``span`` (sample index range) of ``seq``;
+    ``gravity`` (m/s^2) the magnitude the residuals integrate with."""
     gt = gt_at_imu(seq) if gt is None else gt
     i0, i1 = span if span is not None else (0, len(seq.imu))
     starts = window_starts(gt.ok, length, i0, i1)
     if len(starts) == 0:
         raise ValueError(f"{seq.name}: no {length}-sample window with full ground truth")
     points = np.maximum(1, np.round(np.asarray(POINTS) * length).astype(int))
-    r, J = input_jacobian(seq, gt, starts, length, model, points, COMPONENTS)
+    r, J = input_jacobian(seq, gt, starts, length, model, points, COMPONENTS, gravity)
     idx = starts[:, None] + np.arange(length + 1)[None, :]
     data = InputData.from_imu(seq.imu, gt.R_WB)
     noisy = InputData.from_imu(_with_noise(seq), gt.R_WB)
