@@ -7,6 +7,8 @@ tracks, the smoother runs on the same problem and window with each IMU factor:
 (``ImuFactor`` + ``BetweenFactorConstantBias``), ``learned`` (the project's Python
 ``LearnedImuFactor`` + ``NeuralBiasFactor`` on the random-walk model, i.e. the
 same math as ``native``) and, with ``--model``, the learned bias ODE and noise.
+It also measures what one IMU factor costs per Levenberg-Marquardt iteration as the
+estimate grows (:func:`callback_cost`), Python against native.
 Real-time factor = sequence span / smoother time, by the wall clock and by the
 process's CPU time (GTSAM may use several threads; on a shared machine the wall
 clock counts other jobs); ratios = time / combined's time, both ways.
@@ -19,6 +21,8 @@ import json
 import os
 import time
 from pathlib import Path
+
+import numpy as np
 
 DEFAULT_SEQUENCE = "V1_02_medium"
 
@@ -73,8 +77,67 @@ def measure(seq_dir: Path, model_dir: Path | None) -> dict:
     return {"sequence": seq.name, "model": str(model_dir) if model_dir else None, "rows": rows}
 
 
+def callback_cost(seq_dir: Path, sizes: tuple[int, ...] = (50, 300, 600, 1200),
+                  factors: int = 20, reps: int = 10) -> dict[int, dict[str, float]]:
+    """CPU microseconds per IMU factor per Levenberg-Marquardt iteration, for the Python
+    ``LearnedImuFactor`` and GTSAM's native ``ImuFactor`` on the same 0.2 s interval,
+    in a graph of ``n`` variables (``sizes``; the others are points with priors).
+
+    Each cost is the time of ``factors`` copies of the factor minus that of the graph
+    without them: what a Python callback costs as the estimate grows, which is why
+    the fixed-lag window keeps its variables few (smart factors, no landmark keys).
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import B, L, V, X
+
+    from lbdu_gtsam.factors.interval import ImuInterval
+    from lbdu_gtsam.factors.learned_imu import learned_imu_factor
+    from lbdu_gtsam.imu_model import bind_raw
+    from lbdu_gtsam.io.asl import load_sequence
+
+    seq = load_sequence(seq_dir)
+    t0 = int(seq.imu.t_ns[len(seq.imu) // 2])
+    interval = ImuInterval(bind_raw(seq.imu, seq.noise), t0, t0 + 200_000_000, np.zeros(6))
+    keys = (X(0), V(0), X(1), V(1), B(0))
+    variants = {"python": learned_imu_factor(interval, *keys),
+                "native": gtsam.ImuFactor(*keys, interval.pim)}
+    out: dict[int, dict[str, float]] = {}
+    for n in sizes:
+        values, base = gtsam.Values(), gtsam.NonlinearFactorGraph()
+        for key, val, prior in ((X(0), gtsam.Pose3(), gtsam.PriorFactorPose3),
+                                (X(1), gtsam.Pose3(), gtsam.PriorFactorPose3),
+                                (V(0), np.zeros(3), gtsam.PriorFactorVector),
+                                (V(1), np.zeros(3), gtsam.PriorFactorVector),
+                                (B(0), gtsam.imuBias.ConstantBias(), gtsam.PriorFactorConstantBias)):
+            values.insert(key, val)
+            dim = 3 if prior is gtsam.PriorFactorVector else 6
+            base.add(prior(key, val, gtsam.noiseModel.Isotropic.Sigma(dim, 1.0)))
+        for k in range(n - len(keys)):
+            values.insert(L(k), np.zeros(3))
+            base.add(gtsam.PriorFactorPoint3(L(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 1.0)))
+
+        def cpu_per_iteration(graph) -> float:
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(1)
+            c = time.process_time()
+            for _ in range(reps):
+                gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            return (time.process_time() - c) / reps
+
+        t_base = cpu_per_iteration(base)
+        out[n] = {}
+        for name, factor in variants.items():
+            graph = gtsam.NonlinearFactorGraph(base)
+            for _ in range(factors):
+                graph.add(factor)
+            out[n][name] = 1e6 * (cpu_per_iteration(graph) - t_base) / factors
+    return out
+
+
 def bench(args: argparse.Namespace) -> int:
-    out = measure(_sequence(args), Path(args.model) if args.model else None)
+    seq_dir = _sequence(args)
+    out = measure(seq_dir, Path(args.model) if args.model else None)
+    out["callback_cost_us"] = callback_cost(seq_dir)
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -87,4 +150,9 @@ def bench(args: argparse.Namespace) -> int:
               f"{r['realtime_factor_cpu']:>14.2f}{r['ratio_to_combined']:>13.2f}"
               f"{r['ratio_to_combined_cpu']:>12.2f}{r['ape_m']:>8.3f}"
               f"{r['resets']:>8d}")
+    print("IMU factor cost per Levenberg-Marquardt iteration vs variables in the estimate "
+          "(CPU us per factor)")
+    print(f"{'variables':>10}{'python':>10}{'native':>10}{'python extra':>14}")
+    for n, c in out["callback_cost_us"].items():
+        print(f"{n:>10}{c['python']:>10.0f}{c['native']:>10.0f}{c['python'] - c['native']:>14.0f}")
     return 0
