@@ -174,12 +174,15 @@ def test_compression_keeps_the_information():
     np.testing.assert_allclose(H_c.T @ r_c, H.T @ r, atol=1e-10)
 
 
+def _random_update(seed: int, n: int, h_cols: int):
+    """An SPD covariance (n,n), a Jacobian (4, h_cols) and a residual (4,)."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n, n))
+    return A @ A.T + np.eye(n), rng.normal(size=(4, h_cols)), rng.normal(size=4)
+
+
 def test_ekf_update_matches_the_textbook_gain():
-    rng = np.random.default_rng(5)
-    A = rng.normal(size=(6, 6))
-    P = A @ A.T + np.eye(6)
-    H = rng.normal(size=(4, 6))
-    r = rng.normal(size=4)
+    P, H, r = _random_update(5, 6, 6)
     var = 0.3
     dx, P_new = upd.ekf_update(P, H, r, var)
     S = H @ P @ H.T + var * np.eye(4)
@@ -201,11 +204,7 @@ def test_chi2_statistic_matches_the_dense_formula():
 
 
 def test_ekf_update_on_a_column_block_equals_the_zero_padded_one():
-    rng = np.random.default_rng(10)
-    A = rng.normal(size=(9, 9))
-    P = A @ A.T + np.eye(9)
-    H = rng.normal(size=(4, 3))
-    r = rng.normal(size=4)
+    P, H, r = _random_update(10, 9, 3)
     H_full = np.zeros((4, 9))
     H_full[:, 3:6] = H
     for a, b in zip(upd.ekf_update(P, H, r, 0.3, cols=slice(3, 6)),
