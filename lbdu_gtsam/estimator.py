@@ -75,3 +75,7 @@ class EstimatorResult:
     timing_s: dict[str, float] = field(default_factory=dict)
     diagnostics: dict = field(default_factory=dict)
     innovations: Innovations | None = None
+
+    def span_s(self, t0_ns: int) -> float:
+        """Seconds from ``t0_ns`` (the initial state's stamp) to the last estimate; 0 if none."""
+        return float(self.t_ns[-1] - t0_ns) * 1e-9 if len(self.t_ns) else 0.0

@@ -210,7 +210,7 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     for name, (t, p, q) in result.trajectories.items():
         write_tum(out / f"trajectory_{name}.tum", t, p, q)
     metrics = evaluate(problem.seq, result)
-    span_s = float(result.t_ns[-1] - problem.x0.t_ns) * 1e-9
+    span_s = result.span_s(problem.x0.t_ns)
     timing = dict(result.timing_s, build_s=t_build, estimator_s=t_run, span_s=span_s,
                   realtime_factor=span_s / t_run if t_run > 0 else None)
     config = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}

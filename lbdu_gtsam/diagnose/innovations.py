@@ -206,8 +206,8 @@ def fix_before_after(seq: Sequence, calib: ImuCalibration, vo: VisionOptions,
                        "seed": vo.seed, "notes": notes}
         for side, problem in (("before", before), ("after", after)):
             res = load_estimator(name)(problem)
-            span = float(res.t_ns[-1] - problem.x0.t_ns) * 1e-9 if len(res.t_ns) else 0.0
-            entry[side] = {"metrics": evaluate(problem.seq, res), "span_s": span,
+            entry[side] = {"metrics": evaluate(problem.seq, res),
+                           "span_s": res.span_s(problem.x0.t_ns),
                            "tracks_sha1": tracks_digest(problem.tracks)}
         out.append(entry)
     return out
@@ -272,7 +272,7 @@ def run_estimators(problem, estimators: tuple[str, ...], alpha: float = 0.01,
                 entry["notes"]["covers"] = ("the initial values: LM failed ("
                                             f"{res.diagnostics['batch_failed']})")
         entry["metrics"] = evaluate(problem.seq, res)
-        entry["span_s"] = float(res.t_ns[-1] - problem.x0.t_ns) * 1e-9 if len(res.t_ns) else 0.0
+        entry["span_s"] = res.span_s(problem.x0.t_ns)
         out.append(entry)
     return out
 

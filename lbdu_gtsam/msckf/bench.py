@@ -61,7 +61,7 @@ def measure(seq_dir: Path, model_dir: Path | None) -> dict:
         cpu0 = time.process_time()
         res = run_msckf(EstimationProblem(seq, bound, tracks, x0, {}))
         cpu = time.process_time() - cpu0
-        span = float(res.t_ns[-1] - x0.t_ns) * 1e-9
+        span = res.span_s(x0.t_ns)
         t = res.timing_s
         rows[name] = {"span_s": span, "bind_s": t_bind, **t, "cpu_s": cpu,
                       "realtime_factor": span / t["total"], "realtime_factor_cpu": span / cpu,

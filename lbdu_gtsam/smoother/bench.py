@@ -21,8 +21,12 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from lbdu_gtsam.types import Sequence
 
 DEFAULT_SEQUENCE = "V1_02_medium"
 
@@ -39,18 +43,16 @@ def _sequence(args: argparse.Namespace) -> Path:
     return root
 
 
-def measure(seq_dir: Path, model_dir: Path | None) -> dict:
+def measure(seq: "Sequence", model_dir: Path | None) -> dict:
     """Smoother seconds, real-time factor and APE per IMU-factor variant."""
     from lbdu_gtsam.estimator import EstimationProblem
     from lbdu_gtsam.eval.metrics import evaluate
     from lbdu_gtsam.imu_model import bind
     from lbdu_gtsam.initial_state import from_ground_truth
-    from lbdu_gtsam.io.asl import load_sequence
     from lbdu_gtsam.smoother.fixed_lag import run_smoother
     from lbdu_gtsam.types import GroundTruth
     from lbdu_gtsam.vision.synth import simulate_tracks
 
-    seq = load_sequence(seq_dir)
     tracks = simulate_tracks(seq, seed=0)
     variants = [("combined", "raw", "fixed"), ("native", "raw", "fixed"),
                 ("learned", "raw", "fixed")]
@@ -63,7 +65,7 @@ def measure(seq_dir: Path, model_dir: Path | None) -> dict:
         t0, cpu0 = time.perf_counter(), time.process_time()
         res = run_smoother(EstimationProblem(seq, model, tracks, x0, {"imu_factor": imu_factor}))
         secs, cpu = time.perf_counter() - t0, time.process_time() - cpu0
-        span = float(res.t_ns[-1] - x0.t_ns) * 1e-9
+        span = res.span_s(x0.t_ns)
         traj = GroundTruth(res.t_ns, res.p_WB, res.q_WB_wxyz)
         ape = evaluate(traj, seq.gt).to_dict()["ape_m"]
         rows[f"{imu_factor} ({bias}/{noise})"] = {
@@ -77,7 +79,7 @@ def measure(seq_dir: Path, model_dir: Path | None) -> dict:
     return {"sequence": seq.name, "model": str(model_dir) if model_dir else None, "rows": rows}
 
 
-def callback_cost(seq_dir: Path, sizes: tuple[int, ...] = (50, 300, 600, 1200),
+def callback_cost(seq: "Sequence", sizes: tuple[int, ...] = (50, 300, 600, 1200),
                   factors: int = 20, reps: int = 10) -> dict[int, dict[str, float]]:
     """CPU microseconds per IMU factor per Levenberg-Marquardt iteration, for the Python
     ``LearnedImuFactor`` and GTSAM's native ``ImuFactor`` on the same 0.2 s interval,
@@ -93,9 +95,7 @@ def callback_cost(seq_dir: Path, sizes: tuple[int, ...] = (50, 300, 600, 1200),
     from lbdu_gtsam.factors.interval import ImuInterval
     from lbdu_gtsam.factors.learned_imu import learned_imu_factor
     from lbdu_gtsam.imu_model import bind_raw
-    from lbdu_gtsam.io.asl import load_sequence
 
-    seq = load_sequence(seq_dir)
     t0 = int(seq.imu.t_ns[len(seq.imu) // 2])
     interval = ImuInterval(bind_raw(seq.imu, seq.noise), t0, t0 + 200_000_000, np.zeros(6))
     keys = (X(0), V(0), X(1), V(1), B(0))
@@ -135,9 +135,11 @@ def callback_cost(seq_dir: Path, sizes: tuple[int, ...] = (50, 300, 600, 1200),
 
 
 def bench(args: argparse.Namespace) -> int:
-    seq_dir = _sequence(args)
-    out = measure(seq_dir, Path(args.model) if args.model else None)
-    out["callback_cost_us"] = callback_cost(seq_dir)
+    from lbdu_gtsam.io.asl import load_sequence
+
+    seq = load_sequence(_sequence(args))
+    out = measure(seq, Path(args.model) if args.model else None)
+    out["callback_cost_us"] = callback_cost(seq)
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
