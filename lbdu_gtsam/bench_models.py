@@ -1,6 +1,6 @@
-"""Benchmarks of the learned IMU models (``lbdu bench train``, ``lbdu bench models``).
+"""``lbdu bench models``: per-sample inference costs of the learned IMU models.
 
-Shapes, not data, set these costs, so both run on synthetic IMU streams (with
+Shapes, not data, set these costs, so it runs on synthetic IMU streams (with
 ``--model`` the per-sample costs use that model's weights and width).
 """
 
@@ -34,49 +34,6 @@ def _timeit(fn, reps: int) -> float:
     for _ in range(reps):
         fn()
     return (time.perf_counter() - t) / reps
-
-
-def bench_train(args: argparse.Namespace) -> int:
-    """Training throughput (windows/s) per stage and preset, a few steps each."""
-    import torch
-
-    from lbdu_gtsam.training import trainer
-    from lbdu_gtsam.types import EUROC_NOISE
-
-    torch.set_num_threads(2)
-    seq = _synthetic(20_000)
-    rows = []
-    for name in ("cpu-quick", "paper"):
-        pre = trainer.PRESETS[name]
-        model = trainer.new_model([seq], pre, EUROC_NOISE, "euroc")
-        dtype = model.cfg.torch_dtype
-        seqs_u = [torch.as_tensor(seq.u, dtype=dtype)]
-        for stage in trainer.STAGES:
-            n, L, per, _ = trainer.stage_shape(stage, pre)
-            ch = trainer.make_chunks([seq], L, n, dtype)
-            opts = trainer._optimizers(model, stage, pre)
-            idx = torch.arange(per)
-            b0 = torch.zeros(per, 6, dtype=dtype)
-
-            def step():
-                ls = trainer._stage_step(model, stage, pre, ch, idx, b0, seqs_u)
-                for k, o in opts.items():
-                    o.zero_grad()
-                    ls[k].backward()
-                    o.step()
-            s = _timeit(step, 1)
-            windows = per * (L // n)
-            rows.append({"preset": name, "stage": stage, "width": pre.width, "windows": windows,
-                         "s_per_step": s, "windows_per_s": windows / s})
-    base = rows[0]["windows_per_s"]
-    if args.json:
-        print(json.dumps(rows, indent=2))
-        return 0
-    print(f"{'preset':10} {'stage':6} {'width':>5} {'win/step':>8} {'s/step':>8} {'windows/s':>10} {'vs quick gyro':>13}")
-    for r in rows:
-        print(f"{r['preset']:10} {r['stage']:6} {r['width']:5d} {r['windows']:8d} "
-              f"{r['s_per_step']:8.3f} {r['windows_per_s']:10.0f} {r['windows_per_s'] / base:13.3f}")
-    return 0
 
 
 def bench_models(args: argparse.Namespace) -> int:

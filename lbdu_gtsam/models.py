@@ -32,6 +32,7 @@ is the one place that applies it; the estimators get it through
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import asdict, dataclass, field
 
@@ -110,10 +111,46 @@ class ResMLP(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        x = self.inp(z)
+        """In ``z``'s dtype (weights cast to it: training evaluates the net in float32)."""
+        x = _linear(self.inp, z)
         for l1, l2 in zip(self.l1, self.l2):
-            x = x + l2(torch.tanh(l1(x)))
-        return self.out(torch.tanh(x))
+            x = x + _linear(l2, torch.tanh(_linear(l1, x)))
+        return _linear(self.out, torch.tanh(x))
+
+
+def _linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    return nn.functional.linear(x, layer.weight.to(x.dtype), layer.bias.to(x.dtype))
+
+
+class BiasHalf(enum.IntEnum):
+    """The two decoupled halves of the bias ODE (``f_g`` reads only ``b_g``, ``f_a`` only
+    ``b_a``), as their index into ``[b_g, b_a]``."""
+
+    GYRO = 0
+    ACCEL = 1
+
+
+class RolloutScheme(str, enum.Enum):
+    """How :meth:`BiasODE.rollout_half` evaluates the Euler recursion."""
+
+    PICARD = "picard"          # batched fixed-point iteration (training's default)
+    SEQUENTIAL = "sequential"  # sample by sample (the reference)
+
+
+@dataclass(frozen=True)
+class RolloutKernels:
+    """How a rollout is computed; every choice gives the same Euler sequence up to
+    round-off (``net_dtype`` float32: up to float32 round-off of the rates)."""
+
+    scheme: RolloutScheme = RolloutScheme.PICARD
+    net_dtype: str | None = None   # 'float32'/'float64' for the MLP; None: the inputs'
+    grad_iters: int = 2            # Picard iterations that carry the gradient
+    max_iters: int = 60            # then fall back to the sequential loop
+    tol_ulps: float = 64.0         # converged: max change <= tol_ulps eps(net) bias_scale
+
+    @property
+    def torch_net_dtype(self) -> torch.dtype | None:
+        return None if self.net_dtype is None else getattr(torch, self.net_dtype)
 
 
 class BiasODE(nn.Module):
@@ -128,29 +165,95 @@ class BiasODE(nn.Module):
         self.register_buffer("bias_scale", _f64(cfg.bias_scale))
         self.register_buffer("rate_scale", _f64(cfg.rate_scale))
 
-    def forward(self, b: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        zs = (s - self.in_mean) / self.in_std
-        zg = torch.cat([b[..., :3] / self.bias_scale[0], zs], -1)
-        za = torch.cat([b[..., 3:] / self.bias_scale[1], zs], -1)
-        return torch.cat([self.rate_scale[0] * self.f_g(zg),
-                          self.rate_scale[1] * self.f_a(za)], -1)
+    def normalize(self, s: torch.Tensor) -> torch.Tensor:
+        return (s - self.in_mean) / self.in_std
 
-    def rollout(self, b0: torch.Tensor, s: torch.Tensor, dt: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+    def half_rate(self, half: BiasHalf, b_half: torch.Tensor, zs: torch.Tensor,
+                  net_dtype: torch.dtype | None = None) -> torch.Tensor:
+        """``f_g`` or ``f_a`` (..., 3) at that half's bias (..., 3), normalized inputs
+        ``zs``; the MLP evaluated in ``net_dtype`` (default: the inputs'), the rate
+        returned in the inputs' dtype."""
+        mlp = self.f_g if half is BiasHalf.GYRO else self.f_a
+        z = torch.cat([b_half / self.bias_scale[half], zs], -1)
+        return self.rate_scale[half] * mlp(z.to(net_dtype or z.dtype)).to(z.dtype)
+
+    def forward(self, b: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        zs = self.normalize(s)
+        return torch.cat([self.half_rate(BiasHalf.GYRO, b[..., :3], zs),
+                          self.half_rate(BiasHalf.ACCEL, b[..., 3:], zs)], -1)
+
+    def rollout(self, b0: torch.Tensor, s: torch.Tensor, dt: torch.Tensor,
+                kernels: RolloutKernels = RolloutKernels()) -> tuple[torch.Tensor, torch.Tensor]:
         """Explicit Euler ``b_{k+1} = b_k + f(b_k, s_k) dt_k`` over ``s`` (B, L, 12),
         ``dt`` (B, L) s from ``b0`` (B, 6).
 
         Returns biases at the L input samples (B, L, 6) (``b_0 = b0``) and the rates
-        ``f_k`` (B, L, 6) used for the curvature regularizer.
+        ``f_k`` (B, L, 6) used for the curvature regularizer. Both halves by
+        :meth:`rollout_half`.
         """
+        zs = self.normalize(s)
+        halves = [self.rollout_half(h, b0[..., 3 * h:3 * h + 3], zs, dt, kernels) for h in BiasHalf]
+        return torch.cat([b for b, _ in halves], -1), torch.cat([f for _, f in halves], -1)
+
+    def rollout_half(self, half: BiasHalf, b0: torch.Tensor, zs: torch.Tensor, dt: torch.Tensor,
+                     kernels: RolloutKernels = RolloutKernels()
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Euler rollout of one half from ``b0`` (B, 3) over normalized inputs ``zs``
+        (B, L, 12): biases and rates (B, L, 3).
+
+        Computed by Picard iteration on the whole sequence at once,
+        ``b <- b0 + sum_{j<k} f(b_j, s_j) dt_j``, whose fixed point *is* the Euler
+        sequence (the map is triangular, so iteration ``i`` makes ``b_0..b_i`` exact).
+        Bias rates are tiny against the bias scale (``|df/db| T`` ~ 1e-2 over 5 s), so
+        it converges to round-off in a few iterations, each one batched network call
+        instead of L sequential ones (``lbdu bench train`` measures the gain). The
+        search runs without gradient; the last ``grad_iters`` iterations carry it,
+        which differs from backpropagating through the Euler loop by about
+        ``(|df/db| T)^grad_iters`` relative. Not converged after ``max_iters``: the
+        sample-by-sample loop (:meth:`rollout_sequential`), which is also the
+        ``RolloutScheme.SEQUENTIAL`` reference. The sums stay in the inputs' dtype
+        whatever ``kernels.net_dtype`` (float32 would lose the small increments).
+        """
+        k, net = kernels, kernels.torch_net_dtype
+        if k.scheme is RolloutScheme.SEQUENTIAL:
+            return self.rollout_sequential(half, b0, zs, dt, net)
+        tol = k.tol_ulps * torch.finfo(net or zs.dtype).eps * float(self.bias_scale[half])
+        b0 = b0[..., None, :]
+        h = dt[..., None]
+        with torch.no_grad():
+            b = b0.expand(*zs.shape[:-1], 3)
+            for _ in range(k.max_iters):
+                b_next = b0 + _exclusive_cumsum(self.half_rate(half, b, zs, net) * h)
+                done = bool((b_next - b).abs().max() <= tol)
+                b = b_next
+                if done:
+                    break
+            else:
+                return self.rollout_sequential(half, b0[..., 0, :], zs, dt, net)
+        f = self.half_rate(half, b, zs, net)
+        for _ in range(k.grad_iters):
+            b = b0 + _exclusive_cumsum(f * h)
+            f = self.half_rate(half, b, zs, net)
+        return b, f
+
+    def rollout_sequential(self, half: BiasHalf, b0: torch.Tensor, zs: torch.Tensor,
+                           dt: torch.Tensor, net_dtype: torch.dtype | None = None
+                           ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`rollout_half` sample by sample: the reference, and the fallback."""
         b = b0
         bs, fs = [], []
-        for k in range(s.shape[-2]):
-            f = self(b, s[..., k, :])
+        for k in range(zs.shape[-2]):
+            f = self.half_rate(half, b, zs[..., k, :], net_dtype)
             bs.append(b)
             fs.append(f)
             b = b + f * dt[..., k, None]
         return torch.stack(bs, -2), torch.stack(fs, -2)
+
+
+def _exclusive_cumsum(x: torch.Tensor) -> torch.Tensor:
+    """``y_k = sum_{j<k} x_j`` along dim -2 (``y_0 = 0``)."""
+    c = torch.cumsum(x, -2)
+    return torch.cat([torch.zeros_like(c[..., :1, :]), c[..., :-1, :]], -2)
 
 
 class UncertaintyNet(nn.Module):
@@ -172,13 +275,18 @@ class UncertaintyNet(nn.Module):
         self.register_buffer("u_mean", _f64(cfg.in_mean[:6]))
         self.register_buffer("u_std", _f64(cfg.in_std[:6]))
 
-    def encode(self, windows: torch.Tensor) -> torch.Tensor:
-        """``windows`` (M, W, 6) raw samples, oldest first -> ``log psd`` (M, 6)."""
-        z = (windows - self.u_mean) / self.u_std
-        x = torch.nn.functional.gelu(self.conv(z.transpose(1, 2))).transpose(1, 2)
-        _, h = self.gru(x)
+    def encode(self, windows: torch.Tensor, net_dtype: torch.dtype | None = None) -> torch.Tensor:
+        """``windows`` (M, W, 6) raw samples, oldest first -> ``log psd`` (M, 6), the
+        network evaluated in ``net_dtype`` (default: the windows'; training uses float32
+        on float64 weights, which get float64 gradients)."""
+        dt = net_dtype or windows.dtype
+        z = ((windows - self.u_mean) / self.u_std).to(dt)
+        conv = nn.functional.conv1d(z.transpose(1, 2), self.conv.weight.to(dt), self.conv.bias.to(dt))
+        x = nn.functional.gelu(conv).transpose(1, 2)
+        _, h = _call_in(self.gru, dt, x)
         h = h[-1]
-        return torch.cat([self.d_g(h), self.d_a(h)], -1) + self.log_psd0
+        out = torch.cat([_call_in(self.d_g, dt, h), _call_in(self.d_a, dt, h)], -1)
+        return out.to(windows.dtype) + self.log_psd0
 
     def windows(self, u: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Causal windows ending at samples ``k`` (any shape) of one sequence ``u`` (N, 6);
@@ -191,6 +299,12 @@ class UncertaintyNet(nn.Module):
         """``log psd`` (N, 6) at every sample of one sequence ``u`` (N, 6)."""
         k = torch.arange(u.shape[0], device=u.device)
         return torch.cat([self.encode(self.windows(u, kk)) for kk in k.split(chunk)], 0)
+
+
+def _call_in(module: nn.Module, dtype: torch.dtype, *args: torch.Tensor):
+    """``module(*args)`` with its parameters cast to ``dtype`` (differentiably)."""
+    params = {k: v.to(dtype) for k, v in module.named_parameters()}
+    return torch.func.functional_call(module, params, args)
 
 
 class LinearCalib(nn.Module):

@@ -52,12 +52,101 @@ class Preintegrated:
 
 def preintegrate(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
                  noise_psd: torch.Tensor | None = None,
+                 cov0: torch.Tensor | None = None, scan: bool = True) -> Preintegrated:
+    """Preintegrate ``w``, ``a`` (..., N, 3) over ``dt`` (..., N) s (broadcast).
+
+    With ``noise_psd`` (..., N, 6) also propagate the 9x9 covariance from ``cov0``
+    (..., 9, 9) (default zero). ``noise_psd`` may carry extra leading dims
+    (S, ..., N, 6): S covariances are then propagated along one set of increments.
+
+    The increments are evaluated as prefix products (:func:`prefix_products`) and
+    cumulative sums, the covariance from per-sample ``A_k``, ``B_k Q_k B_k^T`` built
+    all at once: the same arithmetic up to the order of the matrix products
+    (round-off), with ``log2 N`` batched steps for the increments instead of ``N``.
+    ``scan=False``: :func:`preintegrate_sequential`, the sample-by-sample reference.
+    """
+    if not scan:
+        return preintegrate_sequential(w, a, dt, noise_psd, cov0)
+    batch = w.shape[:-2]
+    n = w.shape[-2]
+    dt = torch.broadcast_to(dt, (*batch, n))
+    h = dt[..., None]
+    phi = w * h
+    dRk = torch_so3.exp(phi)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device).expand(*batch, 1, 3, 3)
+    R = torch.cat([eye, prefix_products(dRk)], -3)          # (..., N+1, 3, 3)
+    Ra = (R[..., :-1, :, :] @ a[..., None])[..., 0]         # R_k a_k
+    v = _inclusive_from_zero(Ra * h)
+    p = _inclusive_from_zero(v[..., :-1, :] * h + 0.5 * Ra * h * h)
+    t = _inclusive_from_zero(dt[..., None])[..., 0]
+    cov = None
+    if noise_psd is not None:
+        A, Q = _error_transition(R[..., :-1, :, :], a, phi, h, noise_psd)
+        cov = _propagate_cov(A, Q, cov0)
+    return Preintegrated(R, v, p, t, cov)
+
+
+def prefix_products(M: torch.Tensor) -> torch.Tensor:
+    """``P_k = M_0 M_1 ... M_k`` along dim -3 of ``M`` (..., N, d, d): Hillis-Steele
+    scan, ``ceil(log2 N)`` batched matrix products."""
+    P, shift, n = M, 1, M.shape[-3]
+    while shift < n:
+        P = torch.cat([P[..., :shift, :, :], P[..., :-shift, :, :] @ P[..., shift:, :, :]], -3)
+        shift *= 2
+    return P
+
+
+def _inclusive_from_zero(x: torch.Tensor) -> torch.Tensor:
+    """(..., N, d) increments -> (..., N+1, d) partial sums starting at 0."""
+    return torch.cat([torch.zeros_like(x[..., :1, :]), torch.cumsum(x, -2)], -2)
+
+
+def _error_transition(R: torch.Tensor, a: torch.Tensor, phi: torch.Tensor, h: torch.Tensor,
+                      noise_psd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample ``A_k`` (..., N, 9, 9) and ``B_k Q_k B_k^T`` (S.., N, 9, 9) of the
+    covariance recursion (module doc), all samples at once."""
+    batch_n = a.shape[:-1]
+    hh = h[..., None]
+    eye3 = torch.eye(3, dtype=a.dtype, device=a.device)
+    RaX = R @ torch_so3.hat(a)
+    A = torch.eye(9, dtype=a.dtype, device=a.device).repeat(*batch_n, 1, 1)
+    A[..., 0:3, 0:3] = torch_so3.exp(phi).transpose(-1, -2)
+    A[..., 3:6, 0:3] = -RaX * hh
+    A[..., 6:9, 0:3] = -0.5 * RaX * hh * hh
+    A[..., 6:9, 3:6] = eye3 * hh
+    B = torch.zeros(*batch_n, 9, 6, dtype=a.dtype, device=a.device)
+    B[..., 0:3, 0:3] = torch_so3.right_jacobian(phi) * hh
+    B[..., 3:6, 3:6] = R * hh
+    B[..., 6:9, 3:6] = 0.5 * R * hh * hh
+    q = noise_psd / h  # discrete covariance, diagonal
+    return A, (B * q[..., None, :]) @ B.transpose(-1, -2)
+
+
+def _propagate_cov(A: torch.Tensor, Q: torch.Tensor, cov0: torch.Tensor | None) -> torch.Tensor:
+    """``S_{k+1} = A_k S_k A_k^T + Q_k`` from ``S_0 = cov0`` (or 0): (S.., N+1, 9, 9)."""
+    S = torch.zeros(*torch.broadcast_shapes(A.shape[:-3], Q.shape[:-3]), 9, 9,
+                    dtype=A.dtype, device=A.device)
+    if cov0 is not None:
+        S = S + cov0
+    covs = [S]
+    for k in range(A.shape[-3]):
+        Ak = A[..., k, :, :]
+        S = Ak @ S @ Ak.transpose(-1, -2) + Q[..., k, :, :]
+        covs.append(S)
+    return torch.stack(covs, -3)
+
+
+def preintegrate_sequential(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
+                 noise_psd: torch.Tensor | None = None,
                  cov0: torch.Tensor | None = None) -> Preintegrated:
     """Preintegrate ``w``, ``a`` (..., N, 3) over ``dt`` (..., N) s (broadcast).
 
     With ``noise_psd`` (..., N, 6) also propagate the 9x9 covariance from ``cov0``
     (..., 9, 9) (default zero). ``noise_psd`` may carry extra leading dims
     (S, ..., N, 6): S covariances are then propagated along one set of increments.
+
+    Sample by sample, as the module doc writes the recursion: the reference that
+    :func:`preintegrate` is tested and benchmarked against.
     """
     batch = w.shape[:-2]
     n = w.shape[-2]

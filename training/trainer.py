@@ -42,9 +42,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lbdu_gtsam.imu_model import LearnedBiasDynamics, ode_measurements
+from lbdu_gtsam.imu_model import ode_measurements
 from lbdu_gtsam.model_dir import save_model
-from lbdu_gtsam.models import ImuModel, ModelConfig
+from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels, RolloutScheme
 from lbdu_gtsam.types import ImuNoise
 from lbdu_gtsam.training import losses
 from lbdu_gtsam.training.data import TrainSeq, initial_bias, input_stats
@@ -94,6 +94,28 @@ PRESETS = {
 }
 
 
+@dataclass(frozen=True)
+class TrainKernels:
+    """How the training losses are evaluated. Every choice computes the same losses
+    up to round-off (:data:`REFERENCE_KERNELS`, the sample-by-sample float64 path,
+    is what ``lbdu bench train`` measures the default against)."""
+
+    rollout_scheme: RolloutScheme = RolloutScheme.PICARD
+    net_dtype: str | None = "float32"  # the networks' arithmetic (None: the model's dtype)
+    scan: bool = True                  # preintegration by prefix products
+
+    @property
+    def rollout(self) -> RolloutKernels:
+        return RolloutKernels(self.rollout_scheme, self.net_dtype)
+
+    @property
+    def torch_net_dtype(self) -> torch.dtype | None:
+        return self.rollout.torch_net_dtype
+
+
+REFERENCE_KERNELS = TrainKernels(RolloutScheme.SEQUENTIAL, net_dtype=None, scan=False)
+
+
 @dataclass
 class Chunks:
     """Stacked chunks of all sequences: ``seq``, ``k0`` (C,) and per-chunk tensors."""
@@ -135,9 +157,20 @@ def make_chunks(seqs: list[TrainSeq], L: int, n: int, dtype: torch.dtype) -> Chu
 
 
 def rolled_bias(model: ImuModel, seqs: list[TrainSeq]) -> list[np.ndarray]:
-    """Bias at every sample of every sequence from its b0 (estimator's numpy path)."""
-    return [LearnedBiasDynamics(model, q.imu).trajectory(
-        initial_bias(ode_measurements(model, q.imu), q.dataset)) for q in seqs]
+    """Bias (N, 6) at every sample of every sequence from its b0, by the torch rollout
+    (equal to the estimators' numpy Euler path to round-off:
+    ``tests/test_models.py``), no gradient."""
+    out = []
+    for q in seqs:
+        T = model.cfg.torch_dtype
+        b0 = initial_bias(ode_measurements(model, q.imu), q.dataset)
+        with torch.no_grad():
+            b, f = model.bias.rollout(torch.as_tensor(b0, dtype=T)[None],
+                                      torch.as_tensor(q.s[:-1], dtype=T)[None],
+                                      torch.as_tensor(q.dt, dtype=T)[None], RolloutKernels())
+            last = b[0, -1] + f[0, -1] * float(q.dt[-1])
+        out.append(torch.cat([b[0], last[None]]).double().numpy())
+    return out
 
 
 def new_model(seqs: list[TrainSeq], preset: Preset, noise: ImuNoise, dataset: str,
@@ -175,36 +208,71 @@ def _optimizers(model: ImuModel, stage: str, preset: Preset,
 
 def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: torch.Tensor,
                 b_start: torch.Tensor, seqs_u: list[torch.Tensor],
-                gt_log_var: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+                gt_log_var: torch.Tensor | None = None,
+                b_frozen: torch.Tensor | None = None,
+                kernels: TrainKernels = TrainKernels()) -> dict[str, torch.Tensor]:
     """Loss of one batch of chunks ``idx``: 'ode' (stages 1-2) or 'noise' (GT floor
-    ``gt_log_var`` (9,), default :data:`GT_LOG_VAR0`)."""
+    ``gt_log_var`` (9,), default :data:`GT_LOG_VAR0`). ``b_frozen``: the batch's rows of
+    :func:`frozen_bias` (rolled here when None)."""
     n = stage_shape(stage, preset)[0]
-    u, s, dt = ch.u[idx], ch.s[idx], ch.dt[idx]
+    u, dt = ch.u[idx], ch.dt[idx]
     m = model.ode_measurements(u).detach()  # what the bias is subtracted from
     W = u.shape[1] // n
     valid = ch.valid.view(-1, W)[idx].reshape(-1)
+    if b_frozen is None:
+        b_frozen = frozen_bias(model, stage, ch.s[idx], dt, b_start, kernels.rollout)
     if stage == "noise":
-        if gt_log_var is None:
-            gt_log_var = torch.tensor(GT_LOG_VAR0, dtype=u.dtype)
-        with torch.no_grad():
-            b, _ = model.bias.rollout(b_start, s, dt)
-        k = torch.as_tensor(ch.k0[idx.numpy()])[:, None] + torch.arange(u.shape[1])
-        wins = torch.stack([model.noise.windows(seqs_u[j], kk)
-                            for j, kk in zip(ch.seq[idx.numpy()], k)])
-        log_psd = model.noise.encode(wins.reshape(-1, *wins.shape[2:])).view(*u.shape[:2], 6)
-        e_R, e_v, e_p, var = losses.window_residuals(m[..., :3] - b[..., :3], m[..., 3:] - b[..., 3:],
-                                                     dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
-                                                     losses.decoupled_psd(torch.exp(log_psd)),
-                                                     gt_log_var)
-        return {"noise": losses.masked_mean(losses.decoupled_nll_loss(e_R, e_v, e_p, var), valid)}
-    b, rates = model.bias.rollout(b_start, s, dt)
+        return {"noise": _noise_loss(model, ch, idx, m - b_frozen, seqs_u, gt_log_var, valid, n,
+                                     kernels)}
+    half = BiasHalf.GYRO if stage == "gyro" else BiasHalf.ACCEL
+    cols = slice(3 * half, 3 * half + 3)
+    trained, rates = model.bias.rollout_half(half, b_start[:, cols], model.bias.normalize(ch.s[idx]),
+                                             dt, kernels.rollout)
+    b = torch.cat([trained, b_frozen[..., 3:]] if half is BiasHalf.GYRO
+                  else [b_frozen[..., :3], trained], -1)
     e_R, e_v, e_p, _ = losses.window_residuals(m[..., :3] - b[..., :3], m[..., 3:] - b[..., 3:],
-                                               dt, ch.R[idx], ch.v[idx], ch.p[idx], n)
+                                               dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
+                                               scan=kernels.scan)
     per_window = (losses.rotation_loss(e_R) if stage == "gyro"
                   else losses.velocity_position_loss(e_v, e_p))
-    loss = losses.masked_mean(per_window, valid)
-    lam, half = (preset.lambda_g, slice(0, 3)) if stage == "gyro" else (preset.lambda_a, slice(3, 6))
-    return {"ode": loss + lam * losses.curvature(rates[..., half])}
+    lam = preset.lambda_g if stage == "gyro" else preset.lambda_a
+    return {"ode": losses.masked_mean(per_window, valid) + lam * losses.curvature(rates)}
+
+
+def frozen_bias(model: ImuModel, stage: str, s: torch.Tensor, dt: torch.Tensor,
+                b_start: torch.Tensor, kernels: RolloutKernels = RolloutKernels()) -> torch.Tensor:
+    """Bias (B, L, 6) of chunks with inputs ``s`` (B, L, 12) from ``b_start`` (B, 6) for
+    the halves that ``stage`` does not train, without gradient (float64 rollout): stage 1
+    holds the accel bias at its start value (its rotation loss does not read it), stage
+    2 rolls the frozen gyro half, stage 3 both. The trained half's columns are unused."""
+    with torch.no_grad():
+        if stage == "noise":
+            return model.bias.rollout(b_start, s, dt, kernels)[0]
+        b = b_start[:, None, :].expand(*s.shape[:-1], 6)
+        if stage == "gyro":
+            return b
+        b_g, _ = model.bias.rollout_half(BiasHalf.GYRO, b_start[:, :3], model.bias.normalize(s),
+                                         dt, kernels)
+        return torch.cat([b_g, b[..., 3:]], -1)
+
+
+def _noise_loss(model: ImuModel, ch: Chunks, idx: torch.Tensor, corrected: torch.Tensor,
+                seqs_u: list[torch.Tensor], gt_log_var: torch.Tensor | None,
+                valid: torch.Tensor, n: int, kernels: TrainKernels) -> torch.Tensor:
+    """Stage 3's decoupled NLL of the bias-corrected measurements (B, L, 6)."""
+    if gt_log_var is None:
+        gt_log_var = torch.tensor(GT_LOG_VAR0, dtype=corrected.dtype)
+    L = corrected.shape[1]
+    k = torch.as_tensor(ch.k0[idx.numpy()])[:, None] + torch.arange(L)
+    wins = torch.stack([model.noise.windows(seqs_u[j], kk)
+                        for j, kk in zip(ch.seq[idx.numpy()], k)])
+    log_psd = model.noise.encode(wins.reshape(-1, *wins.shape[2:]),
+                                 kernels.torch_net_dtype).view(*corrected.shape[:2], 6)
+    e_R, e_v, e_p, var = losses.window_residuals(corrected[..., :3], corrected[..., 3:],
+                                                 ch.dt[idx], ch.R[idx], ch.v[idx], ch.p[idx], n,
+                                                 losses.decoupled_psd(torch.exp(log_psd)),
+                                                 gt_log_var, kernels.scan)
+    return losses.masked_mean(losses.decoupled_nll_loss(e_R, e_v, e_p, var), valid)
 
 
 def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
@@ -309,13 +377,15 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
                 traj = rolled_bias(model, seqs)
                 b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
                                           dtype=dtype)
+                b_frozen = frozen_bias(model, stage, ch.s, ch.dt, b_start)
             g = torch.Generator().manual_seed(seed * 1_000_003 + si * 10_007 + epoch)
             perm = torch.randperm(len(ch.seq), generator=g)
             sums: dict[str, float] = {}
             bar = tqdm(perm.split(per_batch), desc=f"{stage} {epoch + 1}/{epochs}",
                        disable=not progress, leave=False)
             for idx in bar:
-                ls = _stage_step(model, stage, preset, ch, idx, b_start[idx], seqs_u, gt_log_var)
+                ls = _stage_step(model, stage, preset, ch, idx, b_start[idx], seqs_u, gt_log_var,
+                                 b_frozen[idx])
                 for k, o in opts.items():
                     o.zero_grad()
                     ls[k].backward()

@@ -8,7 +8,7 @@ import importlib
 # name -> "module:function"; each function takes the parsed args and prints its table.
 BENCHES: dict[str, str] = {
     "msckf": "lbdu_gtsam.msckf.bench:bench",
-    "train": "lbdu_gtsam.bench_models:bench_train",
+    "train": "lbdu_gtsam.training.bench:bench_train",
     "models": "lbdu_gtsam.bench_models:bench_models",
     "smoother": "lbdu_gtsam.smoother.bench:bench",
 }
@@ -20,6 +20,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", help="dataset root or sequence folder (default: LBDU_DATA)")
     p.add_argument("--model", help="model directory from `lbdu train`")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--preset", default="cpu-quick", help="train: the training preset")
+    p.add_argument("--steps", type=int, default=4, help="train: Adam steps per measured row")
     p.set_defaults(func=run)
 
 

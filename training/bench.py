@@ -1,0 +1,208 @@
+"""``lbdu bench train``: training throughput per stage, today's kernels against the
+sample-by-sample float64 reference, on the same EuRoC train-split windows, in one run.
+
+For each stage the same batches of chunks go through ``steps`` Adam steps twice,
+from the same weights: with :data:`~lbdu_gtsam.training.trainer.REFERENCE_KERNELS`
+(the path training used before the batched kernels) and with the default
+:class:`~lbdu_gtsam.training.trainer.TrainKernels`. It prints samples per second by
+the wall clock and per CPU-second (per core), their ratio, and the relative
+difference of the loss after the last step. Then the default kernels once per
+torch thread count, alone and beside one competing CPU-bound process, which is how
+``lbdu train`` chooses its thread default (:data:`DEFAULT_THREADS`).
+
+The untrained ODE's last layers are zero (a constant bias, which the batched
+rollout settles in one iteration), so without ``--model`` the bias MLPs' output
+layers get a fixed random perturbation to time a non-trivial field.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class StageTiming:
+    stage: str
+    kernels: str
+    threads: int
+    competitor: bool
+    samples: int      # IMU samples through the loss per step
+    wall_s: float     # per step
+    cpu_s: float      # per step, all threads of this process
+    loss: float       # after the last step
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.samples / self.wall_s
+
+    @property
+    def samples_per_cpu_s(self) -> float:
+        return self.samples / self.cpu_s
+
+
+def _busy(stop) -> None:
+    while not stop.is_set():
+        pass
+
+
+def _train_split(args: argparse.Namespace) -> list:
+    from lbdu_gtsam.cli.train import find_split
+    from lbdu_gtsam.errors import DataError
+    from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.training.data import prepare
+
+    root = args.data or os.environ.get("LBDU_DATA")
+    if not root:
+        raise DataError("--data", "give the data root or EuRoC folder (or set LBDU_DATA)")
+    euroc = Path(root) / "euroc" if (Path(root) / "euroc").is_dir() else Path(root)
+    return [prepare(load_sequence(p)) for p in find_split(euroc, "euroc", "train")]
+
+
+def _model(seqs: list, preset, model_dir: str | None):
+    import torch
+
+    from lbdu_gtsam.training import trainer
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    model = trainer.new_model(seqs, preset, EUROC_NOISE, "euroc")
+    if model_dir:
+        from lbdu_gtsam.model_dir import load_model
+        model.load_state_dict(load_model(model_dir).state_dict())
+        return model
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for mlp in (model.bias.f_g, model.bias.f_a):
+            for p in mlp.out.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+    return model
+
+
+def _reference_rolled_bias(model, seqs: list) -> list[np.ndarray]:
+    """The per-epoch re-roll as training did it before: the estimators' numpy Euler loop."""
+    from lbdu_gtsam.imu_model import LearnedBiasDynamics, ode_measurements
+    from lbdu_gtsam.training.data import initial_bias
+
+    return [LearnedBiasDynamics(model, q.imu).trajectory(
+        initial_bias(ode_measurements(model, q.imu), q.dataset)) for q in seqs]
+
+
+def _epoch_start(model, seqs: list, stage: str, ch, reference: bool):
+    """What an epoch computes before its steps: the re-rolled start biases and (default
+    kernels) the frozen halves of every chunk; the reference rolled them in each step."""
+    import torch
+
+    from lbdu_gtsam.training import trainer
+
+    traj = (_reference_rolled_bias if reference else trainer.rolled_bias)(model, seqs)
+    b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
+                              dtype=model.cfg.torch_dtype)
+    return b_start, None if reference else trainer.frozen_bias(model, stage, ch.s, ch.dt, b_start)
+
+
+def time_stage(model, seqs: list, stage: str, preset, kernels, steps: int
+               ) -> tuple[int, float, float, float]:
+    """``steps`` Adam steps of ``stage`` on a copy of ``model``, first batches of a
+    fixed shuffle: (samples per step, wall s per step, CPU s per step, last loss). The
+    step times include the epoch's start (:func:`_epoch_start`) spread over its steps."""
+    import torch
+
+    from lbdu_gtsam.training import trainer
+
+    model = copy.deepcopy(model)
+    dtype = model.cfg.torch_dtype
+    n, L, per, _ = trainer.stage_shape(stage, preset)
+    ch = trainer.make_chunks(seqs, L, n, dtype)
+    w0, c0 = time.perf_counter(), time.process_time()
+    b_start, b_frozen = _epoch_start(model, seqs, stage, ch, kernels == trainer.REFERENCE_KERNELS)
+    batches = torch.randperm(len(ch.seq), generator=torch.Generator().manual_seed(0)).split(per)
+    t_wall = (time.perf_counter() - w0) / len(batches) * steps
+    t_cpu = (time.process_time() - c0) / len(batches) * steps
+    seqs_u = [torch.as_tensor(q.u, dtype=dtype) for q in seqs]
+    opts = trainer._optimizers(model, stage, preset)
+    for i, idx in enumerate([batches[i % len(batches)] for i in range(steps + 1)]):
+        w0, c0 = time.perf_counter(), time.process_time()
+        ls = trainer._stage_step(model, stage, preset, ch, idx, b_start[idx], seqs_u,
+                                 b_frozen=None if b_frozen is None else b_frozen[idx],
+                                 kernels=kernels)
+        for k, o in opts.items():
+            o.zero_grad()
+            ls[k].backward()
+            o.step()
+        if i:  # the first step warms up
+            t_wall += time.perf_counter() - w0
+            t_cpu += time.process_time() - c0
+    loss = float(next(iter(ls.values())).detach())
+    return per * L, t_wall / steps, t_cpu / steps, loss
+
+
+def measure(seqs: list, preset, model, steps: int, threads: list[int]) -> list[StageTiming]:
+    import torch
+
+    from lbdu_gtsam.training import trainer
+
+    rows = []
+
+    def run(stage, name, kernels, n_threads, competitor):
+        torch.set_num_threads(n_threads)
+        rows.append(StageTiming(stage, name, n_threads, competitor,
+                                *time_stage(model, seqs, stage, preset, kernels, steps)))
+    for stage in trainer.STAGES:
+        run(stage, "reference", trainer.REFERENCE_KERNELS, 1, False)
+        run(stage, "default", trainer.TrainKernels(), 1, False)
+    stop = mp.Event()
+    for competitor in (False, True):
+        proc = None
+        if competitor:
+            proc = mp.Process(target=_busy, args=(stop,), daemon=True)
+            proc.start()
+        try:
+            for n_threads in threads:
+                if n_threads == 1 and not competitor:
+                    continue  # measured above
+                for stage in trainer.STAGES:
+                    run(stage, "default", trainer.TrainKernels(), n_threads, competitor)
+        finally:
+            if proc is not None:
+                stop.set()
+                proc.join()
+    return rows
+
+
+def _print(rows: list[StageTiming], header: str) -> None:
+    print(header)
+    print(f"{'stage':6} {'kernels':10} {'thr':>3} {'compete':>7} {'samples/s':>10} "
+          f"{'per CPU-s':>10} {'x ref wall':>10} {'x ref CPU':>9} {'loss rel diff':>13}")
+    ref = {r.stage: r for r in rows if r.kernels == "reference"}
+    for r in rows:
+        b = ref[r.stage]
+        print(f"{r.stage:6} {r.kernels:10} {r.threads:3d} {'yes' if r.competitor else 'no':>7} "
+              f"{r.samples_per_s:10.0f} {r.samples_per_cpu_s:10.0f} "
+              f"{b.wall_s / r.wall_s:10.2f} {b.cpu_s / r.cpu_s:9.2f} "
+              f"{abs(r.loss - b.loss) / abs(b.loss):13.2e}")
+
+
+def bench_train(args: argparse.Namespace) -> int:
+    from lbdu_gtsam.training import trainer
+
+    preset = trainer.PRESETS[args.preset]
+    seqs = _train_split(args)
+    model = _model(seqs, preset, args.model)
+    rows = measure(seqs, preset, model, args.steps, [1, 2])
+    if args.json:
+        print(json.dumps([{**r.__dict__, "samples_per_s": r.samples_per_s,
+                           "samples_per_cpu_s": r.samples_per_cpu_s} for r in rows], indent=2))
+        return 0
+    load = os.getloadavg()[0]
+    _print(rows, f"preset {args.preset} (width {preset.width}), EuRoC train split "
+           f"({', '.join(q.name for q in seqs)}), {args.steps} steps per row, "
+           f"load average {load:.1f} on {os.cpu_count()} cores")
+    return 0
