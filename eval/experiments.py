@@ -1,32 +1,32 @@
 """The paper's experiments (Sec. V-B..V-E) as grids of cells, and the driver that runs one.
 
-An :class:`Experiment` names its test sequences, IMU modes ``(bias, noise)``,
-protocols and cell function; :func:`run_experiment` resolves the sequences under
+An :class:`Experiment` holds all there is to one experiment: its test sequences, IMU
+modes ``(bias, noise)``, protocols, cell function, tables and figures; adding one is
+one :func:`register` call. :func:`run_experiment` resolves the sequences under
 ``--data``, expands the grid (:func:`lbdu_gtsam.eval.grid.expand`), runs it on an
 executor (:func:`lbdu_gtsam.eval.executor.run_cells`, which caches finished cells)
-and writes ``config.json``, ``metrics.json`` and, through
-:func:`lbdu_gtsam.eval.report.write_report`, ``tables.md`` and the figures.
+and writes ``config.json``, ``metrics.json`` and, through :func:`write_report`,
+``tables.md`` and the figures.
 """
 
 from __future__ import annotations
 
 import json
 import platform
-import re
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.eval.executor import SweepResult, run_cells
+from lbdu_gtsam.eval import report
+from lbdu_gtsam.eval.cells import run_cell, run_openloop_cell
+from lbdu_gtsam.eval.executor import CellFn, SweepResult, run_cells
 from lbdu_gtsam.eval.grid import Cell, dumps, expand
+from lbdu_gtsam.eval.labels import LEARNED_LEARNED, RAW_FIXED, short_name
 
-RAW_FIXED = ("raw", "fixed")
-LEARNED_LEARNED = ("learned", "learned")
 ABLATION_MODES = (RAW_FIXED, ("learned", "fixed"), ("raw", "learned"), LEARNED_LEARNED)
-MODE_LABELS = {RAW_FIXED: "Raw+Fixed", ("learned", "fixed"): "Learned+Fixed",
-               ("raw", "learned"): "Raw+Learned", LEARNED_LEARNED: "Learned+Learned"}
 OPENLOOP_MODES = ("raw", "raw-static", "linear", "learned")
 OUTAGE_DURATIONS_S = (1, 2, 3, 5, 10)
 OUTAGE_START_S = 50.0
@@ -34,19 +34,34 @@ EUROC_TEST = ("MH_04_difficult", "V1_01_easy", "V1_03_difficult", "V2_02_medium"
 TUMVI_TEST = ("dataset-room2_512_16", "dataset-room4_512_16", "dataset-room6_512_16")
 MANIFEST = ("config.json", "metrics.json")
 
+# The markdown sections of tables.md, and the figure files written (both from saved files only).
+TablesFn = Callable[[report.Rows], list[str]]
+FiguresFn = Callable[[report.Rows], list[Path]]
+
 
 @dataclass(frozen=True)
 class Experiment:
-    """One paper experiment. ``protocols(outage_start_s)`` gives the grid's protocol dicts."""
+    """One experiment. ``protocols(outage_start_s)`` gives the grid's protocol dicts.
+
+    ``cell`` runs one cell (:data:`lbdu_gtsam.eval.executor.CellFn`; a module-level
+    function, so that worker processes can import it); ``tables`` and ``figures``
+    make the report from the run directory. ``runs_estimators``: False when ``cell``
+    runs none of :data:`lbdu_gtsam.runner.ESTIMATORS` (then ``estimators`` are fixed
+    labels, not a choice); ``deterministic``: the cell ignores its seed, so one repeat.
+    """
 
     name: str
     doc: str
     sequences: tuple[str, ...]
     modes: tuple[tuple[str, str], ...]
+    tables: TablesFn
+    figures: FiguresFn
+    cell: CellFn = run_cell
     estimators: tuple[str, ...] = ("msckf", "smoother")
     outage_durations_s: tuple[float, ...] = ()
     distortion: str | None = None
-    cell_fn: str = "run_cell"
+    runs_estimators: bool = True
+    deterministic: bool = False
 
     def protocols(self, outage_start_s: float) -> list[dict]:
         protos = [{"outage": [outage_start_s, d]} for d in self.outage_durations_s]
@@ -55,25 +70,45 @@ class Experiment:
         return protos or [{}]
 
 
-EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
+EXPERIMENTS: dict[str, Experiment] = {}
+
+
+def register(exp: Experiment) -> Experiment:
+    """Make ``exp`` known to :func:`run_experiment`, ``lbdu experiment`` and ``lbdu report``."""
+    if exp.name in EXPERIMENTS:
+        raise ValueError(f"experiment {exp.name!r} is registered already")
+    EXPERIMENTS[exp.name] = exp
+    return exp
+
+
+for _exp in (
     Experiment("nominal", "APE/AOE on the EuRoC and TUM-VI test sequences, Raw+Fixed vs "
-               "Learned+Learned (Table IV)", EUROC_TEST + TUMVI_TEST, (RAW_FIXED, LEARNED_LEARNED)),
+               "Learned+Learned (Table IV)", EUROC_TEST + TUMVI_TEST, (RAW_FIXED, LEARNED_LEARNED),
+               tables=report.tables_nominal, figures=report.figures_modes),
     Experiment("outage", "an outage at 50 s lasting 1-10 s on the EuRoC test sequences: mean "
                "RPE/ROE per duration (Table V), APE and recovery RPE (Fig. outage)", EUROC_TEST,
-               (RAW_FIXED, LEARNED_LEARNED), outage_durations_s=OUTAGE_DURATIONS_S),
+               (RAW_FIXED, LEARNED_LEARNED), tables=report.tables_outage,
+               figures=report.figures_outage, outage_durations_s=OUTAGE_DURATIONS_S),
     Experiment("distortion", "the repeated pixel-shift ramp on V2_02: median AOE/APE over "
                "repeats (Table VI, Fig. distortion)", ("V2_02_medium",),
-               (RAW_FIXED, LEARNED_LEARNED), distortion="paper"),
+               (RAW_FIXED, LEARNED_LEARNED), tables=report.tables_distortion,
+               figures=report.figures_modes, distortion="paper"),
     Experiment("ablation", "a 3 s outage at 50 s on the EuRoC test sequences, bias x noise "
-               "modes (Table VII)", EUROC_TEST, ABLATION_MODES, outage_durations_s=(3,)),
+               "modes (Table VII)", EUROC_TEST, ABLATION_MODES, tables=report.tables_ablation,
+               figures=report.figures_modes, outage_durations_s=(3,)),
     Experiment("filter-vs-smoother", "the same inputs through the MSCKF, the fixed-lag "
                "smoother and batch refinement: accuracy, NEES, realtime factor", EUROC_TEST,
-               (RAW_FIXED, LEARNED_LEARNED), estimators=("msckf", "smoother", "batch")),
+               (RAW_FIXED, LEARNED_LEARNED), tables=report.tables_filter_vs_smoother,
+               figures=report.figures_filter_vs_smoother,
+               estimators=("msckf", "smoother", "batch")),
     Experiment("open-loop", "open-loop gyro and strapdown integration (lbdu integrate) on the "
                "test sequences, Raw / Raw-static / Linear / Learned (Fig. open-loop)",
                EUROC_TEST + TUMVI_TEST, tuple((m, "-") for m in OPENLOOP_MODES),
-               estimators=("integrate",), cell_fn="run_openloop_cell"),
-)}
+               tables=report.tables_open_loop, figures=report.figures_open_loop,
+               cell=run_openloop_cell, estimators=("integrate",), runs_estimators=False,
+               deterministic=True),
+):
+    register(_exp)
 
 
 def get_experiment(name: str) -> Experiment:
@@ -81,15 +116,6 @@ def get_experiment(name: str) -> Experiment:
         raise DataError("experiment", f"unknown experiment {name!r}; expected one of "
                         f"{sorted(EXPERIMENTS)}")
     return EXPERIMENTS[name]
-
-
-def short_name(sequence: str) -> str:
-    """Table label: ``MH_04_difficult`` -> ``MH_04``, ``dataset-room2_512_16`` -> ``room2``."""
-    m = re.match(r"^(MH_\d\d|V\d_\d\d)_", sequence)
-    if m:
-        return m.group(1)
-    m = re.match(r"^dataset-(\w+?)_\d+_\d+$", sequence)
-    return m.group(1) if m else sequence
 
 
 def resolve_sequences(data: Path, wanted: list[str] | None, default: tuple[str, ...]
@@ -138,8 +164,7 @@ def plan(exp: Experiment, sequences: dict[str, dict], estimators: list[str], rep
     for name, info in sequences.items():
         modes = [m for m in exp.modes
                  if not (m[0] == "raw-static" and info["dataset"] != "euroc")]
-        # The open-loop integration is deterministic: one repeat is all there is.
-        n_rep = 1 if exp.cell_fn == "run_openloop_cell" else repeats
+        n_rep = 1 if exp.deterministic else repeats
         cells += expand(exp.name, [name], estimators, modes, n_rep, protos)
     return cells
 
@@ -199,15 +224,13 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
     (data, models, sequences, estimators, duration, options) or it is refused, since
     cached cells would otherwise mix with new ones. More repeats are allowed.
     """
-    from lbdu_gtsam.eval import cells as cell_module
-    from lbdu_gtsam.eval.report import write_report
     from lbdu_gtsam.runner import ESTIMATORS
 
     exp = get_experiment(name)
     if repeats < 1:
         raise DataError("--repeats", f"expected >= 1, got {repeats}")
     estimators = list(estimators or exp.estimators)
-    if exp.cell_fn == "run_cell":
+    if exp.runs_estimators:
         unknown = [e for e in estimators if e not in ESTIMATORS]
         if unknown:
             raise DataError("--estimators", f"{', '.join(unknown)} not available; registered: "
@@ -239,8 +262,7 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
     (out / "config.json").write_text(dumps(config) + "\n")
     ctx = {"sequences": seqs, "models": models, "duration_s": duration_s,
            "options": options or {}}
-    fn = getattr(cell_module, exp.cell_fn)
-    res = run_cells(fn, cells, out, ctx, executor=executor, workers=workers,
+    res = run_cells(exp.cell, cells, out, ctx, executor=executor, workers=workers,
                     ray_address=ray_address)
     write_metrics(out, cells, res)
     write_report(out)
@@ -270,3 +292,16 @@ def write_metrics(out: Path, cells: list[Cell], res: SweepResult) -> Path:
     path = out / "metrics.json"
     path.write_text(dumps({"cells": rows, "failed": failed}) + "\n")
     return path
+
+
+def write_report(run_dir: str | Path) -> list[Path]:
+    """(Re)write ``tables.md`` and ``figures/*.png|pdf`` of a run directory with its
+    experiment's tables and figures; returns the paths."""
+    rows = report.Rows(Path(run_dir))
+    name = rows.config.get("experiment")
+    if name not in EXPERIMENTS:
+        raise DataError(rows.dir / "config.json", f"unknown experiment {name!r}", field="experiment")
+    exp = EXPERIMENTS[name]
+    tables = rows.dir / "tables.md"
+    tables.write_text(report.tables_markdown(rows, exp.tables(rows)))
+    return [tables, *(exp.figures(rows) if rows.rows else [])]

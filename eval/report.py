@@ -2,7 +2,9 @@
 
 Reads ``config.json``, ``metrics.json`` and the cells' ``series.npz``
 (:mod:`lbdu_gtsam.eval.cells`); never the data, never an estimator. So
-``lbdu report RUN_DIR`` regenerates exactly what ``lbdu experiment`` wrote.
+``lbdu report RUN_DIR`` regenerates exactly what ``lbdu experiment`` wrote. The
+``tables_*`` and ``figures_*`` functions are the paper experiments' own, named on
+their :class:`lbdu_gtsam.eval.experiments.Experiment`.
 
 Layout: in every table a method's cell is the median over repeats with
 [min, max]; the lowest median of a row is bold unless the table says otherwise;
@@ -22,7 +24,7 @@ import numpy as np
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval import figures
 from lbdu_gtsam.eval.cells import SERIES
-from lbdu_gtsam.eval.experiments import LEARNED_LEARNED, MODE_LABELS, RAW_FIXED, short_name
+from lbdu_gtsam.eval.labels import LEARNED_LEARNED, MODE_LABELS, RAW_FIXED, short_name
 from lbdu_gtsam.eval.grid import Cell, cell_from_json
 from lbdu_gtsam.eval.tables import method_table, summarize
 
@@ -135,7 +137,7 @@ def _mode_table(rows: Rows, seqs: list[str], metrics: list[str], **kw) -> str:
 
 # --- tables per experiment --------------------------------------------------------------
 
-def _tables_nominal(rows: Rows) -> list[str]:
+def tables_nominal(rows: Rows) -> list[str]:
     out = []
     for est in _estimators(rows):
         for ds, seqs in _by_dataset(rows).items():
@@ -155,7 +157,7 @@ def _mean_over_sequences(rows: Rows, metric: str, seqs: list[str], **kw) -> list
             if len(v) == len(seqs)]
 
 
-def _tables_outage(rows: Rows) -> list[str]:
+def tables_outage(rows: Rows) -> list[str]:
     out = []
     modes = _modes(rows)
     labels = {mode_label(m): m for m in modes}
@@ -184,13 +186,13 @@ def _tables_outage(rows: Rows) -> list[str]:
     return out
 
 
-def _tables_distortion(rows: Rows) -> list[str]:
+def tables_distortion(rows: Rows) -> list[str]:
     return [f"### {est}: median AOE (deg) / APE (m) RMSE under the pixel-shift ramp\n\n"
             + _mode_table(rows, rows.sequences, ["AOE", "APE"], estimator=est)
             for est in _estimators(rows)]
 
 
-def _tables_ablation(rows: Rows) -> list[str]:
+def tables_ablation(rows: Rows) -> list[str]:
     durs = ", ".join(f"{d:g} s" for d in _durations(rows))
     return [f"### {est}: APE / RPE (m) under a {durs} outage, bias x noise modes\n\n"
             "Table VII transposed: one row per sequence, the four modes side by side.\n\n"
@@ -198,7 +200,7 @@ def _tables_ablation(rows: Rows) -> list[str]:
             for est in _estimators(rows)]
 
 
-def _tables_filter_vs_smoother(rows: Rows) -> list[str]:
+def tables_filter_vs_smoother(rows: Rows) -> list[str]:
     out = []
     ests = _estimators(rows)
     short = {short_name(s): s for s in rows.sequences}
@@ -220,7 +222,7 @@ def _tables_filter_vs_smoother(rows: Rows) -> list[str]:
     return out
 
 
-def _tables_open_loop(rows: Rows) -> list[str]:
+def tables_open_loop(rows: Rows) -> list[str]:
     out = []
     modes = [m for m, _ in _modes(rows)]
     for ds, seqs in _by_dataset(rows).items():
@@ -234,12 +236,8 @@ def _tables_open_loop(rows: Rows) -> list[str]:
     return out
 
 
-TABLES = {"nominal": _tables_nominal, "outage": _tables_outage,
-          "distortion": _tables_distortion, "ablation": _tables_ablation,
-          "filter-vs-smoother": _tables_filter_vs_smoother, "open-loop": _tables_open_loop}
-
-
-def tables_markdown(rows: Rows) -> str:
+def tables_markdown(rows: Rows, sections: list[str]) -> str:
+    """``tables.md``: the run's settings and failures, then the experiment's ``sections``."""
     cfg = rows.config
     name = cfg["experiment"]
     lines = [f"# {name}", "", cfg.get("description", ""), "",
@@ -259,8 +257,7 @@ def tables_markdown(rows: Rows) -> str:
                      "as –):")
         lines += [f"  - `{f['cell']['key']}`: {f['error']}" for f in rows.failed]
     lines.append("")
-    for t in TABLES[name](rows):
-        lines += [t]
+    lines += sections
     return "\n".join(lines).rstrip() + "\n"
 
 
@@ -339,27 +336,38 @@ def _protocols(rows: Rows) -> list[dict]:
     return list({c.protocol: c.protocol_dict for c, _ in rows.rows}.values())
 
 
-def _figures_estimator(rows: Rows) -> list[Path]:
-    name = rows.config["experiment"]
+def _hardest_protocol(rows: Rows) -> tuple[dict, tuple]:
+    """The protocol the trajectory-style figures show, the longest outage, and its cell key."""
+    proto = max(_protocols(rows), key=lambda p: (p.get("outage") or (0, 0))[1])
+    return proto, tuple(sorted(proto.items()))
+
+
+def figures_modes(rows: Rows) -> list[Path]:
+    """Per sequence and estimator, the IMU modes side by side (:func:`_figures_for_group`)."""
+    proto, pkey = _hardest_protocol(rows)
+    methods = {mode_label(m): {"mode": m} for m in _modes(rows)}
+    return [p for seq in rows.sequences for est in _estimators(rows)
+            for p in _figures_for_group(rows, seq, {"estimator": est, "protocol": pkey},
+                                        methods, proto, est)]
+
+
+def figures_outage(rows: Rows) -> list[Path]:
+    """:func:`figures_modes` and, per sequence and estimator, the outage summary."""
+    proto, _ = _hardest_protocol(rows)
+    return figures_modes(rows) + [p for seq in rows.sequences for est in _estimators(rows)
+                                  for p in _figure_outage(rows, seq, est, proto)]
+
+
+def figures_filter_vs_smoother(rows: Rows) -> list[Path]:
+    """Per sequence and IMU mode, the estimators side by side, and their NEES over time."""
+    proto, pkey = _hardest_protocol(rows)
+    methods = {e: {"estimator": e} for e in _estimators(rows)}
     paths: list[Path] = []
-    protos = _protocols(rows)
-    # The trajectory-style figures show the hardest protocol: the longest outage.
-    proto = max(protos, key=lambda p: (p.get("outage") or (0, 0))[1])
-    pkey = tuple(sorted(proto.items()))
     for seq in rows.sequences:
-        if name == "filter-vs-smoother":
-            for mode in _modes(rows):
-                methods = {e: {"estimator": e} for e in _estimators(rows)}
-                paths += _figures_for_group(rows, seq, {"mode": mode, "protocol": pkey}, methods,
-                                            proto, mode_label(mode))
-                paths += _figures_nees(rows, seq, mode)
-            continue
-        for est in _estimators(rows):
-            methods = {mode_label(m): {"mode": m} for m in _modes(rows)}
-            paths += _figures_for_group(rows, seq, {"estimator": est, "protocol": pkey},
-                                        methods, proto, est)
-            if name == "outage":
-                paths += _figure_outage(rows, seq, est, proto)
+        for mode in _modes(rows):
+            paths += _figures_for_group(rows, seq, {"mode": mode, "protocol": pkey}, methods,
+                                        proto, mode_label(mode))
+            paths += _figures_nees(rows, seq, mode)
     return paths
 
 
@@ -400,7 +408,7 @@ def _figure_outage(rows: Rows, seq: str, est: str, proto: dict) -> list[Path]:
                                   f"((c): {o[1]:g} s outage, pre-outage alignment)")
 
 
-def _figures_open_loop(rows: Rows) -> list[Path]:
+def figures_open_loop(rows: Rows) -> list[Path]:
     paths = []
     for seq in rows.sequences:
         panels = []
@@ -411,18 +419,4 @@ def _figures_open_loop(rows: Rows) -> list[Path]:
         if panels[0][1]:
             paths += figures.error_over_time(panels, rows.dir / FIG_DIR / f"openloop_{short_name(seq)}",
                                              title=f"{short_name(seq)}: open-loop integration")
-    return paths
-
-
-def write_report(run_dir: str | Path) -> list[Path]:
-    """(Re)write ``tables.md`` and ``figures/*.png|pdf`` of a run directory; returns the paths."""
-    rows = Rows(Path(run_dir))
-    name = rows.config.get("experiment")
-    if name not in TABLES:
-        raise DataError(rows.dir / "config.json", f"unknown experiment {name!r}", field="experiment")
-    tables = rows.dir / "tables.md"
-    tables.write_text(tables_markdown(rows))
-    paths = [tables]
-    if rows.rows:
-        paths += _figures_open_loop(rows) if name == "open-loop" else _figures_estimator(rows)
     return paths

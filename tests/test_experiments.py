@@ -13,15 +13,19 @@ import pytest
 from lbdu_gtsam import so3
 from lbdu_gtsam.cli import main
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.eval.cells import recovery_rpe, run_cell, time_pairs
+from lbdu_gtsam.eval import figures
+from lbdu_gtsam.eval.cells import SERIES, recovery_rpe, run_cell, time_pairs
 from lbdu_gtsam.eval.executor import run_cells
-from lbdu_gtsam.eval.experiments import (EXPERIMENTS, LEARNED_LEARNED, RAW_FIXED, plan,
-                                         run_experiment, short_name)
-from lbdu_gtsam.eval.grid import dumps, expand
-from lbdu_gtsam.eval.report import write_report
+from lbdu_gtsam.eval.experiments import (EXPERIMENTS, Experiment, plan, register,
+                                         run_experiment, write_report)
+from lbdu_gtsam.eval.grid import Cell, dumps, expand
+from lbdu_gtsam.eval.labels import LEARNED_LEARNED, RAW_FIXED, short_name
+from lbdu_gtsam.eval.report import Rows
+from lbdu_gtsam.eval.tables import method_table
 from lbdu_gtsam.io.asl import load_sequence
 from lbdu_gtsam.io.tum import read_tum
 from lbdu_gtsam.sim.simulate import simulate
+from lbdu_gtsam.types import seconds
 
 DURATION_S = 8.0   # each run stops 8 s after its start (2 s rest, then motion): seconds per cell
 
@@ -242,3 +246,64 @@ def test_cell_series_keeps_only_stamps_the_ground_truth_covers(sim_root) -> None
     np.testing.assert_allclose(s["pos_err_pre_m"], 0.0, atol=1e-9)
     np.testing.assert_allclose(s["b_gt"], np.c_[gt.b_g, gt.b_a])
     np.testing.assert_allclose(s["nees_pos"], 0.0, atol=1e-12)
+
+
+# --- a new experiment, registered in one place -------------------------------------------
+
+def _gyro_rate_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
+    """The toy experiment's cell: the mean gyro rate |w| of the sequence, and |w| over time."""
+    seq = load_sequence(ctx["sequences"][cell.sequence]["path"])
+    w = np.linalg.norm(seq.imu.gyro_radps, axis=1)
+    np.savez_compressed(cell_dir / SERIES, t_s=seconds(seq.imu.t_ns, seq.t0_ns), w=w)
+    return {"w_mean": float(w.mean())}
+
+
+def _gyro_rate_tables(rows: Rows) -> list[str]:
+    return ["### mean gyro rate (rad/s)\n\n"
+            + method_table(rows.sequences, ["raw"], ["|w|"],
+                           lambda r, m, k: rows.values("w_mean", sequence=r))]
+
+
+def _gyro_rate_figures(rows: Rows) -> list[Path]:
+    from matplotlib.figure import Figure
+
+    fig = Figure()
+    ax = fig.add_subplot()
+    for c, _ in rows.rows:
+        s = rows.series(c)
+        ax.plot(s["t_s"], s["w"], label=c.sequence)
+    return figures.save(fig, rows.dir / "figures" / "gyro_rate")
+
+
+@pytest.fixture
+def gyro_rate_experiment():
+    exp = register(Experiment(
+        "gyro-rate", "mean gyro rate per sequence", ("simA", "simB"), (RAW_FIXED,),
+        tables=_gyro_rate_tables, figures=_gyro_rate_figures, cell=_gyro_rate_cell,
+        estimators=("imu",), runs_estimators=False, deterministic=True))
+    yield exp
+    del EXPERIMENTS[exp.name]
+
+
+def test_a_registered_experiment_runs_and_reports(sim_root, gyro_rate_experiment, tmp_path,
+                                                  capsys) -> None:
+    """One ``register`` call is all a new experiment needs: the CLI offers it, the executor
+    runs its cells, the report writes its tables and figures."""
+    out = tmp_path / "gyro"
+    assert main(["experiment", "gyro-rate", "--data", str(sim_root), "--out", str(out),
+                 "--repeats", "3", "--workers", "1"]) == 0
+    assert "2 cells done (0 cached), 0 failed" in capsys.readouterr().out
+    rows = json.loads((out / "metrics.json").read_text())["cells"]
+    assert [(r["cell"]["sequence"], r["cell"]["repeat"]) for r in rows] == [("simA", 0), ("simB", 0)]
+    md = (out / "tables.md").read_text()
+    assert md.startswith("# gyro-rate\n\nmean gyro rate per sequence")
+    for name in ("simA", "simB"):
+        w = np.linalg.norm(load_sequence(sim_root / name).imu.gyro_radps, axis=1).mean()
+        assert f"| {name} | {w:.3f} |" in md
+    png = out / "figures" / "gyro_rate.png"
+    assert png.stat().st_size > 1000
+    png.unlink()
+    assert main(["report", str(out)]) == 0
+    assert png.stat().st_size > 1000 and (out / "tables.md").read_text() == md
+    with pytest.raises(ValueError, match="registered already"):
+        register(gyro_rate_experiment)

@@ -16,7 +16,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from lbdu_gtsam.eval.report import write_report
+    from lbdu_gtsam.eval.experiments import write_report
 
     paths = write_report(args.run_dir)
     print(f"{args.run_dir / 'tables.md'} and {len(paths) - 1} figure files")
