@@ -20,8 +20,8 @@ from lbdu_gtsam import __version__, so3
 from lbdu_gtsam.effects import EFFECTS, apply_effects
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.sim import imu_errors
-from lbdu_gtsam.sim.presets import CAM_EVERY, IMU_RATE_HZ, PRESETS, T0_NS
-from lbdu_gtsam.sim.trajectory import random_trajectory, sample
+from lbdu_gtsam.sim.presets import CAM_EVERY, IMU_RATE_HZ, PRESETS, T0_NS, Preset
+from lbdu_gtsam.sim.trajectory import MotionSamples, random_trajectory, sample
 from lbdu_gtsam.sim.writer import write_asl
 from lbdu_gtsam.types import GroundTruth, ImuSamples, Sequence
 
@@ -43,26 +43,9 @@ def simulate(out_dir: str | Path | None = None, preset: str = "euroc-like",
     ``declare_effects``. Returns the in-memory :class:`Sequence` (``dataset='sim'``,
     ``path=out_dir``, or ``Path('<memory>')`` when not written).
     """
-    if preset not in PRESETS:
-        raise DataError("preset", f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
-    if not (1.0 <= duration_s <= MAX_DURATION_S):
-        raise DataError("duration", f"expected 1 to {MAX_DURATION_S:g} s, got {duration_s!r}")
-    if int(seed) != seed or seed < 0:
-        raise DataError("seed", f"expected a non-negative integer, got {seed!r}")
-    checked = []
-    for name, value in effects:
-        if name not in EFFECTS:
-            raise DataError("effects", f"unknown effect {name!r}; expected one of {list(EFFECTS)}")
-        try:
-            checked.append((name, EFFECTS[name].check_value(value)))
-        except ValueError as e:
-            raise DataError("effects", str(e), field=name) from None
-    effects = checked
-    if out_dir is not None:
-        out_dir = Path(out_dir)
-        if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
-            raise DataError(out_dir, "exists and is not an empty folder (expected a new output "
-                            "folder, so no stale file survives)")
+    _check_settings(preset, duration_s, seed)
+    effects = _checked_effects(effects)
+    out_dir = _new_folder(out_dir)
     spec = PRESETS[preset]
     rng_traj, rng_turn_on, rng_walk, rng_noise = (
         np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(4))
@@ -75,31 +58,18 @@ def simulate(out_dir: str | Path | None = None, preset: str = "euroc-like",
 
     clean = apply_effects(ImuSamples(t_ns, motion.gyro_B, motion.force_B), effects, motion.R_WB)
     b_on_g, b_on_a = imu_errors.turn_on_bias(spec.bias, rng_turn_on)
-    if bias:
-        u = imu_errors.motion_inputs(motion.gyro_B, motion.force_B, dt_s)
-        b_g, b_a = imu_errors.bias_trajectory(spec.bias, u, dt_s, b_on_g, b_on_a, spec.noise,
-                                              rng_walk)
-    else:
-        b_g, b_a = np.zeros((len(k), 3)), np.zeros((len(k), 3))
-    gyro, accel = clean.gyro_radps + b_g, clean.accel_mps2 + b_a
-    if noise:
-        n_g, n_a = imu_errors.white_noise(len(k), spec.noise, dt_s, rng_noise)
-        gyro, accel = gyro + n_g, accel + n_a
-    if quantize:
-        gyro = imu_errors.quantize(gyro, spec.gyro_lsb_radps)
-        accel = imu_errors.quantize(accel, spec.accel_lsb_mps2)
+    b_g, b_a = (_bias(spec, motion, dt_s, b_on_g, b_on_a, rng_walk) if bias
+                else (np.zeros((len(k), 3)), np.zeros((len(k), 3))))
+    gyro, accel = _measured(spec, dt_s, clean, b_g, b_a, rng_noise if noise else None, quantize)
 
-    q = so3.quat_from_matrix(motion.R_WB)
-    # One hemisphere along the run (as EuRoC's), not w >= 0 per sample.
-    q *= np.cumprod(np.r_[1.0, np.where(np.sum(q[1:] * q[:-1], -1) < 0, -1.0, 1.0)])[:, None]
-    gt = GroundTruth(t_ns, motion.p_WB, q, motion.v_WB, b_g, b_a)
     name = out_dir.name if out_dir is not None else f"sim_{preset}_seed{seed}"
     settings = {"generator": "lbdu_gtsam.sim", "version": __version__, "preset": preset,
                 "duration_s": float(duration_s), "seed": int(seed), "imu_rate_hz": IMU_RATE_HZ,
                 "camera_rate_hz": IMU_RATE_HZ // CAM_EVERY, "white_noise": bool(noise),
                 "bias": bool(bias), "quantize": bool(quantize)}
     seq = Sequence(name=name, path=out_dir if out_dir is not None else Path("<memory>"),
-                   imu=ImuSamples(t_ns, gyro, accel), noise=spec.noise, gt=gt,
+                   imu=ImuSamples(t_ns, gyro, accel), noise=spec.noise,
+                   gt=_ground_truth(t_ns, motion, b_g, b_a),
                    cam_t_ns=t_ns[::CAM_EVERY], calib=spec.camera, dataset="sim",
                    notes=[f"simulated: {settings}"])
     declared = None
@@ -112,3 +82,67 @@ def simulate(out_dir: str | Path | None = None, preset: str = "euroc-like",
                   cam_comment=f"simulated camera ({preset}); stamps only, no images",
                   sim_info=settings, declared_effects=declared)
     return seq
+
+
+def _check_settings(preset: str, duration_s: float, seed: int) -> None:
+    if preset not in PRESETS:
+        raise DataError("preset", f"unknown preset {preset!r}; expected one of {sorted(PRESETS)}")
+    if not (1.0 <= duration_s <= MAX_DURATION_S):
+        raise DataError("duration", f"expected 1 to {MAX_DURATION_S:g} s, got {duration_s!r}")
+    if int(seed) != seed or seed < 0:
+        raise DataError("seed", f"expected a non-negative integer, got {seed!r}")
+
+
+def _new_folder(out_dir: str | Path | None) -> Path | None:
+    if out_dir is None:
+        return None
+    out_dir = Path(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+        raise DataError(out_dir, "exists and is not an empty folder (expected a new output "
+                        "folder, so no stale file survives)")
+    return out_dir
+
+
+def _checked_effects(effects: Iterable[tuple[str, float | np.ndarray]]
+                     ) -> list[tuple[str, np.ndarray]]:
+    """``effects`` with each value checked (and shaped) by its effect; DataError otherwise."""
+    checked = []
+    for name, value in effects:
+        if name not in EFFECTS:
+            raise DataError("effects", f"unknown effect {name!r}; expected one of {list(EFFECTS)}")
+        try:
+            checked.append((name, EFFECTS[name].check_value(value)))
+        except ValueError as e:
+            raise DataError("effects", str(e), field=name) from None
+    return checked
+
+
+def _bias(spec: Preset, motion: MotionSamples, dt_s: float, b_on_g: np.ndarray,
+          b_on_a: np.ndarray, rng_walk: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Gyro and accel bias (N,3) from the turn-on values: the motion-dependent law plus
+    the random walk."""
+    u = imu_errors.motion_inputs(motion.gyro_B, motion.force_B, dt_s)
+    return imu_errors.bias_trajectory(spec.bias, u, dt_s, b_on_g, b_on_a, spec.noise, rng_walk)
+
+
+def _measured(spec: Preset, dt_s: float, clean: ImuSamples, b_g: np.ndarray, b_a: np.ndarray,
+              rng_noise: np.random.Generator | None, quantize: bool
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Gyro (rad/s) and accel (m/s^2) readings: the effect-laden signals plus the bias,
+    white noise (``rng_noise``; None: none) and the preset's LSB rounding (``quantize``)."""
+    gyro, accel = clean.gyro_radps + b_g, clean.accel_mps2 + b_a
+    if rng_noise is not None:
+        n_g, n_a = imu_errors.white_noise(len(gyro), spec.noise, dt_s, rng_noise)
+        gyro, accel = gyro + n_g, accel + n_a
+    if quantize:
+        gyro = imu_errors.quantize(gyro, spec.gyro_lsb_radps)
+        accel = imu_errors.quantize(accel, spec.accel_lsb_mps2)
+    return gyro, accel
+
+
+def _ground_truth(t_ns: np.ndarray, motion: MotionSamples, b_g: np.ndarray,
+                  b_a: np.ndarray) -> GroundTruth:
+    q = so3.quat_from_matrix(motion.R_WB)
+    # One hemisphere along the run (as EuRoC's), not w >= 0 per sample.
+    q *= np.cumprod(np.r_[1.0, np.where(np.sum(q[1:] * q[:-1], -1) < 0, -1.0, 1.0)])[:, None]
+    return GroundTruth(t_ns, motion.p_WB, q, motion.v_WB, b_g, b_a)
