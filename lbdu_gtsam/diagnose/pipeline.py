@@ -234,26 +234,72 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
     problem, sel = trace(data, opts, model)
     accepted = {t.name for t in sel.accepted}
     first = sel.tests[0] if sel.tests else []
-    if train:
-        fit_seqs, eval_seqs = train, data
-        # (sequence, estimator start stamp): the held-out data for the VIO runs.
-        held_out = [(s, None) for s in data]
-        evaluated = "the --data sequences"
-        split = f"fit on --train sequences, evaluated on {evaluated}"
-    else:
-        halves = [(len(s.imu) // 2) for s in data]
-        fit_seqs = [with_imu(s, None, (0, h)) for s, h in zip(data, halves)]
-        eval_seqs = [with_imu(s, None, (h, len(s.imu))) for s, h in zip(data, halves)]
-        # The whole sequence, started at the half: the runner's initial-bias rule needs
-        # the sequence's own start (EuRoC's at rest), not the middle of the motion.
-        held_out = [(s, int(s.imu.t_ns[h])) for s, h in zip(data, halves)]
-        evaluated = "the second half of each --data sequence"
-        split = f"fit on the first half of each --data sequence, evaluated on {evaluated}"
-    fit_sel = trace(fit_seqs, opts, model)[1]
+    split = _split(data, train)
+    fit_sel = trace(split.fit, opts, model)[1]
     calib = calibration_of(fit_sel)
-    after_seqs = [with_imu(s, calib) for s in eval_seqs]
+    before_after, after_tests = _evaluate_fix(split.evaluate, calib, opts, model)
     # Bias for the statistics: the nuisance only, so unexplained effects stay visible.
     bias_data = SegmentBias(problem, Selection(), opts.segment_s)
+    st_before = [residual_statistics(data, w, bias_data, model) for w in opts.stat_windows_s]
+    st_trace = residual_statistics(data, opts.trace_window_s, bias_data, model)
+    doc = {
+        "data": [s.name for s in data], "train": [s.name for s in train] if train else [],
+        "model": model_name, "options": dataclasses.asdict(opts),
+        "method": {"rows": "e_R and e_p at window quarter points, per-window start-velocity "
+                           "error projected out",
+                   "nuisance": f"constant gyro+accel bias per {opts.segment_s:g} s segment",
+                   "test": "HAC (Newey-West over windows) Wald F per candidate, Holm-Bonferroni, "
+                           "forward selection", "alpha": opts.alpha},
+        "ranked_effects": _effect_rows(first, accepted),
+        "accepted": [t.name for t in sel.accepted],
+        "accepted_joint": _effect_rows(sel.accepted, accepted),
+        "fix": {"fitted_on": split.described, "fit_accepted": [t.name for t in fit_sel.accepted],
+                **calib.to_json()},
+        "before_after_open_loop": before_after,
+        "after_fix_remaining": _effect_rows(after_tests, set()),
+        "statistics": st_before,
+        "claims": claims(st_trace),
+        "vio": "not run (no --vision): open-loop IMU integration only",
+        "before_after_vio": "not run (no --vision)",
+    }
+    if vio is not None:
+        doc["vio"], doc["before_after_vio"] = _vio_sections(vio, data, calib, split)
+    return Diagnosis(doc, calib, problem, sel)
+
+
+@dataclass(frozen=True)
+class _Split:
+    """Where the fix is fitted (``fit``) and evaluated open-loop (``evaluate``); ``held_out``:
+    the (sequence, estimator start stamp or None) pairs of the VIO before/after runs;
+    ``evaluated`` and ``described`` say so in words."""
+
+    fit: list[Sequence]
+    evaluate: list[Sequence]
+    held_out: list[tuple[Sequence, int | None]]
+    evaluated: str
+    described: str
+
+
+def _split(data: list[Sequence], train: list[Sequence] | None) -> _Split:
+    if train:
+        evaluated = "the --data sequences"
+        return _Split(train, data, [(s, None) for s in data], evaluated,
+                      f"fit on --train sequences, evaluated on {evaluated}")
+    halves = [(len(s.imu) // 2) for s in data]
+    evaluated = "the second half of each --data sequence"
+    return _Split([with_imu(s, None, (0, h)) for s, h in zip(data, halves)],
+                  [with_imu(s, None, (h, len(s.imu))) for s, h in zip(data, halves)],
+                  # The whole sequence, started at the half: the runner's initial-bias rule
+                  # needs the sequence's own start (EuRoC's at rest), not the middle of the motion.
+                  [(s, int(s.imu.t_ns[h])) for s, h in zip(data, halves)], evaluated,
+                  f"fit on the first half of each --data sequence, evaluated on {evaluated}")
+
+
+def _evaluate_fix(eval_seqs: list[Sequence], calib: ImuCalibration, opts: Options,
+                  model: ModelFactory) -> tuple[list[dict], list]:
+    """Open-loop errors of ``eval_seqs`` per horizon before and after ``calib``, and the
+    candidate tests of the residual structure left after it (at the trace window)."""
+    after_seqs = [with_imu(s, calib) for s in eval_seqs]
     no_effect = Options(**{**dataclasses.asdict(opts), "candidates": ()})
     p_before = trace(eval_seqs, no_effect, model)[0]
     # The fitted gravity is not a property of the samples: the after-side integrates with it.
@@ -267,44 +313,25 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
                                  "before": open_loop_errors(sb, h, bias_before, model),
                                  "after": open_loop_errors(sa, h, bias_after, model,
                                                           calib.gravity_mps2)})
-    st_before = [residual_statistics(data, w, bias_data, model) for w in opts.stat_windows_s]
-    st_trace = residual_statistics(data, opts.trace_window_s, bias_data, model)
-    # Residual structure left after the fix, at the trace window, on the held-out data.
     after_tests = (nested_tests(p_after.design, p_after.design.nuisance,
-                                   list(p_after.design.columns)) if calib.terms else [])
-    doc = {
-        "data": [s.name for s in data], "train": [s.name for s in train] if train else [],
-        "model": model_name, "options": dataclasses.asdict(opts),
-        "method": {"rows": "e_R and e_p at window quarter points, per-window start-velocity "
-                           "error projected out",
-                   "nuisance": f"constant gyro+accel bias per {opts.segment_s:g} s segment",
-                   "test": "HAC (Newey-West over windows) Wald F per candidate, Holm-Bonferroni, "
-                           "forward selection", "alpha": opts.alpha},
-        "ranked_effects": _effect_rows(first, accepted),
-        "accepted": [t.name for t in sel.accepted],
-        "accepted_joint": _effect_rows(sel.accepted, accepted),
-        "fix": {"fitted_on": split, "fit_accepted": [t.name for t in fit_sel.accepted],
-                **calib.to_json()},
-        "before_after_open_loop": before_after,
-        "after_fix_remaining": _effect_rows(after_tests, set()),
-        "statistics": st_before,
-        "claims": claims(st_trace),
-        "vio": "not run (no --vision): open-loop IMU integration only",
-        "before_after_vio": "not run (no --vision)",
-    }
-    if vio is not None:
-        from lbdu_gtsam.diagnose import innovations
+                                list(p_after.design.columns)) if calib.terms else [])
+    return before_after, after_tests
 
-        runs = [e for s in data for e in vio.consistency(s)]
-        doc["vio"] = {"runs": runs, "claims": innovations.claims(runs),
-                      "note": "estimators run on the --data sequences (span per run), "
-                              "without the fix"}
-        if any(n != GRAVITY_TERM for n, _ in calib.terms):
-            doc["before_after_vio"] = {
-                "evaluated_on": evaluated, "vision": vio.vision.vision,
-                "runs": [e for s, t in held_out for e in vio.before_after(s, calib, t)]}
-        else:
-            doc["before_after_vio"] = ("no fix: nothing to compare" if not calib.terms else
-                                       "no fix the estimators apply (gravity_magnitude only; "
-                                       "their gravity is fixed): nothing to compare")
-    return Diagnosis(doc, calib, problem, sel)
+
+def _vio_sections(vio: Estimators, data: list[Sequence], calib: ImuCalibration,
+                  split: _Split) -> tuple[dict, dict | str]:
+    """``diagnosis.json``'s ``vio`` (the estimators' consistency on ``data``, without the
+    fix) and ``before_after_vio`` (each estimator on the held-out data without and with it)."""
+    from lbdu_gtsam.diagnose import innovations
+
+    runs = [e for s in data for e in vio.consistency(s)]
+    consistency = {"runs": runs, "claims": innovations.claims(runs),
+                   "note": "estimators run on the --data sequences (span per run), "
+                           "without the fix"}
+    if any(n != GRAVITY_TERM for n, _ in calib.terms):
+        return consistency, {
+            "evaluated_on": split.evaluated, "vision": vio.vision.vision,
+            "runs": [e for s, t in split.held_out for e in vio.before_after(s, calib, t)]}
+    return consistency, ("no fix: nothing to compare" if not calib.terms else
+                         "no fix the estimators apply (gravity_magnitude only; "
+                         "their gravity is fixed): nothing to compare")

@@ -93,8 +93,6 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, xy: np.ndarray,
     """
     F, m = xy.shape[:2]
     valid = np.ones((F, m), bool) if valid is None else valid
-    invalid = ~valid
-    wgt = valid.astype(float)
     R_WA, p_WA = R_WC[:, 0], p_WC[:, 0]
     R_CA = np.swapaxes(R_WC, -1, -2) @ R_WA[:, None]              # anchor -> camera i
     d_W = p_WC - p_WA[:, None]
@@ -102,6 +100,23 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, xy: np.ndarray,
     p_CA = -np.einsum("fmji,fmj->fmi", R_WC, d_W)                  # anchor origin in camera i
     bear = R_CA[..., 2, :] + np.einsum("fmji,fmj->fmi", R_CA[..., :2, :], xy)
     bear /= np.sqrt(np.einsum("fmi,fmi->fm", bear, bear))[..., None]
+    p_A, ok = _linear_point(bear, p_AC, valid, limits)
+    x, ok = _refine_inverse_depth(R_CA, p_CA, xy, valid, p_A, ok, limits)
+    rho = np.where(ok, x[:, 2], 1.0)
+    p_A = np.concatenate([x[:, :2], np.ones((F, 1))], axis=1) / rho[:, None]
+    depth = np.einsum("fmj,fj->fm", R_CA[..., 2, :], p_A) + p_CA[..., 2]
+    ok &= ((depth >= limits.min_depth_m) & (depth <= limits.max_depth_m) | ~valid).all(1)
+    p_W = np.einsum("fij,fj->fi", R_WA, p_A) + p_WA
+    return p_W, ok
+
+
+def _linear_point(bear: np.ndarray, p_AC: np.ndarray, valid: np.ndarray,
+                  limits: TriangulationLimits) -> tuple[np.ndarray, np.ndarray]:
+    """The point ``p_A`` (F,3) in the anchor closest to the rays from ``p_AC`` (F,m,3) along
+    the unit bearings ``bear`` (F,m,3), and ``ok``: enough parallax, a well-conditioned
+    system, in front of the anchor."""
+    F = bear.shape[0]
+    wgt = valid.astype(float)
     # Parallax: the widest angle between two valid bearings (padding repeats the first).
     bear_v = np.where(valid[..., None], bear, bear[:, :1])
     ok = (bear_v @ np.swapaxes(bear_v, -1, -2)).reshape(F, -1).min(1) \
@@ -114,7 +129,18 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, xy: np.ndarray,
     ev = np.linalg.eigvalsh(np.where(ok[:, None, None], A, np.eye(3)))   # A is symmetric PSD
     ok &= ev[:, 0] * limits.max_condition > ev[:, 2]
     p_A, ok = _solve3(A, c, ok)
-    ok &= p_A[:, 2] > limits.min_depth_m
+    return p_A, ok & (p_A[:, 2] > limits.min_depth_m)
+
+
+def _refine_inverse_depth(R_CA: np.ndarray, p_CA: np.ndarray, xy: np.ndarray,
+                          valid: np.ndarray, p_A: np.ndarray, ok: np.ndarray,
+                          limits: TriangulationLimits) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton from ``p_A`` on the anchor's inverse-depth point ``x = (alpha, beta,
+    rho)`` (F,3) against the views' ``xy``; ``ok`` cleared where a view falls behind its
+    camera or a step is singular."""
+    F = xy.shape[0]
+    invalid = ~valid
+    wgt = valid.astype(float)
     # Inverse depth in the anchor: p_Ci = R_CA (alpha, beta, 1) / rho + p_CiA = J x + R_CA[:, 2].
     z_A = np.where(ok, p_A[:, 2], 1.0)
     x = p_A / z_A[:, None]
@@ -139,13 +165,7 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, xy: np.ndarray,
         active &= (adx[:, 0] + adx[:, 1] >= 1e-9) | (adx[:, 2] >= 1e-9 * (1.0 + np.abs(x[:, 2])))
         if not active.any():
             break
-    ok &= x[:, 2] > 0
-    rho = np.where(ok, x[:, 2], 1.0)
-    p_A = np.concatenate([x[:, :2], np.ones((F, 1))], axis=1) / rho[:, None]
-    depth = np.einsum("fmj,fj->fm", R_CA[..., 2, :], p_A) + p_CA[..., 2]
-    ok &= ((depth >= limits.min_depth_m) & (depth <= limits.max_depth_m) | invalid).all(1)
-    p_W = np.einsum("fij,fj->fi", R_WA, p_A) + p_WA
-    return p_W, ok
+    return x, ok & (x[:, 2] > 0)
 
 
 def feature_jacobians(R_WB: np.ndarray, p_WB: np.ndarray, T_BC: np.ndarray, p_W: np.ndarray,
