@@ -13,7 +13,6 @@ import multiprocessing
 import os
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -21,6 +20,7 @@ from typing import Callable
 from tqdm import tqdm
 
 from lbdu_gtsam.eval.grid import Cell, dumps
+from lbdu_gtsam.threads import THREAD_VARS, single_threaded_env
 
 # A cell function: (cell, cell_dir, context) -> JSON-able metrics dict.
 CellFn = Callable[[Cell, Path, dict], dict]
@@ -91,24 +91,6 @@ def run_cells(fn: CellFn, cells: list[Cell], out_dir: Path, context: dict, *,
     return SweepResult(results, failed, skipped)
 
 
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-@contextmanager
-def _single_threaded_env():
-    """Set the thread-count variables to 1 for child processes started inside the block."""
-    old = {k: os.environ.get(k) for k in THREAD_VARS}
-    os.environ.update({k: "1" for k in THREAD_VARS})
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def _dispatch(fn, jobs, context, executor, workers, ray_address):
     if not jobs:
         return
@@ -121,7 +103,7 @@ def _dispatch(fn, jobs, context, executor, workers, ray_address):
         # Fresh (spawned) workers with one BLAS/OpenMP thread each, as Ray runs its tasks:
         # no oversubscription, and the same floating-point reductions on both executors
         # (a multi-threaded BLAS sums in another order, which changes the last digits).
-        with _single_threaded_env(), ProcessPoolExecutor(
+        with single_threaded_env(), ProcessPoolExecutor(
                 max_workers=min(workers, len(jobs)),
                 mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = [pool.submit(_run_guarded, fn, c, d, context) for c, d in jobs]

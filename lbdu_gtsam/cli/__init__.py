@@ -29,6 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from lbdu_gtsam.threads import configure_threads
+
+    configure_threads()
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

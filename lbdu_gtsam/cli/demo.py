@@ -11,7 +11,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", help="EuRoC or TUM-VI root (default: simulate small data sets)")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--quick", action="store_true", help="shorter data and training (for CI)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: 1, or OMP_NUM_THREADS if set; "
+                        "one is fastest here, see `lbdu bench train`)")
     p.set_defaults(func=run)
 
 
@@ -20,7 +22,8 @@ def run(args: argparse.Namespace) -> int:
 
     from lbdu_gtsam.demo import results_table, run_demo
 
-    torch.set_num_threads(args.threads)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     s = run_demo(Path(args.out), Path(args.data) if args.data else None, quick=args.quick)
     print()
     print(results_table(s["runs"]))

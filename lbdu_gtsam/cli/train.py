@@ -22,7 +22,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="what the learned bias is subtracted from: the fitted Linear "
                         "calibration A u~ + c (default) or the raw samples (the paper)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: 1, or OMP_NUM_THREADS if set; "
+                        "one is fastest here, see `lbdu bench train`)")
     p.set_defaults(func=run)
 
 
@@ -47,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.training.data import prepare
     from lbdu_gtsam.training.trainer import PRESETS, STAGES, train
 
-    torch.set_num_threads(args.threads)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
     bad = [s for s in stages if s not in STAGES]
     if bad:

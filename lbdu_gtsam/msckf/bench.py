@@ -19,7 +19,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-SINGLE_THREAD = {k: "1" for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+from lbdu_gtsam.threads import THREAD_VARS
+
+SINGLE_THREAD = {k: "1" for k in THREAD_VARS}
 
 
 def _sequence(args: argparse.Namespace) -> Path:

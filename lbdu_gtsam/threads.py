@@ -1,0 +1,60 @@
+"""The thread pools every ``lbdu`` command starts with, chosen by measurement.
+
+The estimators multiply small matrices and training evaluates small networks, so
+neither gains from a second BLAS/OpenMP thread, and on a busy 2-core machine the
+default pools (one spinning thread per core) cost 2-50x: ``lbdu run --estimator
+msckf`` on 30 s of V2_02 took 18.0 s beside a busy loop against 8.5 s with one
+BLAS thread, and ``lbdu bench train`` measures torch's two threads against one
+(README, Benchmarks). So every command runs with one thread unless the user set
+one of :data:`THREAD_VARS` (an explicit setting always wins), and the experiment
+executor's workers get one thread each (:func:`single_threaded_env`).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from contextlib import contextmanager
+from typing import Iterator
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+DEFAULT_THREADS = 1
+
+
+def user_threads() -> dict[str, str]:
+    """The thread variables the user set."""
+    return {k: os.environ[k] for k in THREAD_VARS if k in os.environ}
+
+
+def configure_threads() -> str:
+    """Apply the default unless the user chose; returns a one-line description.
+
+    Sets the variables (read by torch and GTSAM's OpenMP when they load, and by
+    child processes) and limits the BLAS/OpenMP pools already loaded (numpy's
+    OpenBLAS) through threadpoolctl."""
+    chosen = user_threads()
+    if chosen:
+        return "threads: " + ", ".join(f"{k}={v}" for k, v in chosen.items()) + " (yours)"
+    os.environ.update({k: str(DEFAULT_THREADS) for k in THREAD_VARS})
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(DEFAULT_THREADS)
+    if "torch" in sys.modules:  # loaded before the variables were set
+        import torch
+        torch.set_num_threads(DEFAULT_THREADS)
+    return f"threads: {DEFAULT_THREADS} (lbdu default; set {THREAD_VARS[0]} to choose)"
+
+
+@contextmanager
+def single_threaded_env() -> Iterator[None]:
+    """Set the thread variables to 1 for child processes started inside the block."""
+    old = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update({k: "1" for k in THREAD_VARS})
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
