@@ -140,11 +140,13 @@ def run_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
     """An estimator cell: ``lbdu run`` with the cell's modes, protocol and seed.
 
     ``ctx``: ``sequences`` {name: {"path", "dataset"}}, ``models`` {dataset or '*': dir},
-    optional ``duration_s``, ``options`` (estimator options), ``vision`` (default simulate).
+    optional ``duration_s``, ``options`` (the estimator options that differ from the
+    defaults, a nested dict: :func:`lbdu_gtsam.options.overrides`), ``vision`` (default simulate).
     Returns the runner's metrics plus ``dataset``, the NEES means, ``recovery_rpe_m``
     (outage cells) and ``timing`` (wall-clock: differs between runs, unlike the rest).
     """
     from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.options import EstimatorOptions, from_mapping
     from lbdu_gtsam.runner import RunConfig, run
 
     info = ctx["sequences"][cell.sequence]
@@ -156,7 +158,8 @@ def run_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
                     vision=ctx.get("vision", "simulate"),
                     outage=f"{outage[0]:g}:{outage[1]:g}" if outage else None,
                     distortion=proto.get("distortion"), seed=cell.seed, init="gt",
-                    duration_s=ctx.get("duration_s"), options=dict(ctx.get("options", {})))
+                    duration_s=ctx.get("duration_s"),
+                    options=from_mapping(EstimatorOptions, ctx.get("options")))
     result, metrics = run(cfg, cell_dir, seq)
     if "ape_m" not in metrics:
         raise ValueError(f"no metrics for {cell.key}: {metrics.get('note')}")

@@ -17,10 +17,14 @@ import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval.executor import SweepResult, run_cells
 from lbdu_gtsam.eval.grid import Cell, dumps, expand
+
+if TYPE_CHECKING:
+    from lbdu_gtsam.options import EstimatorOptions
 
 RAW_FIXED = ("raw", "fixed")
 LEARNED_LEARNED = ("learned", "learned")
@@ -192,15 +196,19 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
                    sequences: list[str] | None = None, duration_s: float | None = None,
                    outage_start_s: float = OUTAGE_START_S, executor: str = "local",
                    workers: int | None = None, ray_address: str | None = None,
-                   options: dict | None = None, argv: list[str] | None = None) -> SweepResult:
+                   options: EstimatorOptions | None = None,
+                   argv: list[str] | None = None) -> SweepResult:
     """Run (or resume) experiment ``name`` into ``out``; returns the sweep result.
 
     A rerun into the same ``out`` skips finished cells; it must use the same settings
     (data, models, sequences, estimators, duration, options) or it is refused, since
     cached cells would otherwise mix with new ones. More repeats are allowed.
+    ``options``: the estimators' settings; config.json records those that differ
+    from the defaults.
     """
     from lbdu_gtsam.eval import cells as cell_module
     from lbdu_gtsam.eval.report import write_report
+    from lbdu_gtsam.options import EstimatorOptions, overrides
     from lbdu_gtsam.runner import ESTIMATORS
 
     exp = get_experiment(name)
@@ -224,9 +232,10 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
                             f"directory for {', '.join(lacking)} (--model DIR or --model "
                             "DATASET=DIR)")
     cells = plan(exp, seqs, estimators, repeats, outage_start_s)
+    changed = overrides(options or EstimatorOptions())
     settings = {"experiment": name, "data": str(Path(data).resolve()), "models": models,
                 "sequences": seqs, "estimators": estimators, "duration_s": duration_s,
-                "outage_start_s": outage_start_s, "options": options or {}}
+                "outage_start_s": outage_start_s, "options": changed}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_resume(out, settings)
@@ -238,7 +247,7 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
               "cells": [c.key for c in cells]}
     (out / "config.json").write_text(dumps(config) + "\n")
     ctx = {"sequences": seqs, "models": models, "duration_s": duration_s,
-           "options": options or {}}
+           "options": changed}
     fn = getattr(cell_module, exp.cell_fn)
     res = run_cells(fn, cells, out, ctx, executor=executor, workers=workers,
                     ray_address=ray_address)

@@ -8,12 +8,17 @@ identical inputs and any comparison is one flag apart.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from lbdu_gtsam.imu_model import BoundImuModel
 from lbdu_gtsam.types import Sequence
 from lbdu_gtsam.vision.tracks import FeatureTracks
+
+if TYPE_CHECKING:
+    from lbdu_gtsam.options import EstimatorOptions
+    from lbdu_gtsam.vision.rig import EstimatorCamera
 
 
 @dataclass
@@ -27,13 +32,34 @@ class InitialState:
     b: np.ndarray
 
 
+def _default_options() -> "EstimatorOptions":
+    # Imported here: the option structs live beside the estimators, which import this module.
+    from lbdu_gtsam.options import EstimatorOptions
+    return EstimatorOptions()
+
+
 @dataclass
 class EstimationProblem:
+    """What every estimator gets. ``options``: its settings
+    (:class:`~lbdu_gtsam.options.EstimatorOptions`); ``end_ns``: stop at this stamp
+    (``lbdu run --duration``, or where a track file ends; None: the IMU's end)."""
+
     seq: Sequence
     model: BoundImuModel
     tracks: FeatureTracks | None
     x0: InitialState
-    options: dict = field(default_factory=dict)
+    options: "EstimatorOptions" = field(default_factory=_default_options)
+    end_ns: int | None = None
+
+    def camera(self, needed_by: str) -> "EstimatorCamera":
+        """The camera of ``options.camera`` and the sequence calibration
+        (:func:`lbdu_gtsam.vision.rig.resolve_camera`)."""
+        from lbdu_gtsam.vision.rig import resolve_camera
+        return resolve_camera(self.seq, self.options.camera, needed_by)
+
+    def stop_ns(self, last_ns: int) -> int:
+        """``end_ns`` clipped to ``last_ns`` (the last IMU stamp)."""
+        return last_ns if self.end_ns is None else min(last_ns, int(self.end_ns))
 
 
 @dataclass

@@ -223,10 +223,9 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
     datasheet value in every mode. With the learned bias, the bound ``imu`` is
     :func:`ode_measurements` (the ODE still reads the raw samples' spline).
     """
-    if bias not in ("raw", "learned"):
-        raise ValueError(f"bias must be 'raw' or 'learned', got {bias!r}")
-    if noise not in ("fixed", "learned"):
-        raise ValueError(f"noise must be 'fixed' or 'learned', got {noise!r}")
+    from lbdu_gtsam.choices import BiasMode, NoiseMode
+
+    bias, noise = BiasMode.parse(bias, "bias"), NoiseMode.parse(noise, "noise")
     if bias == "raw" and noise == "fixed":
         return bind_raw(imu, noise_params)
     if model is None:

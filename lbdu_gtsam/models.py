@@ -38,8 +38,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-
-ODE_INPUTS = ("raw", "linear")
+from lbdu_gtsam.choices import OdeInput
 
 
 @dataclass
@@ -62,11 +61,11 @@ class ModelConfig:
     # ``dataset`` (euroc, tumvi), so the default untrained model is the fixed-noise one.
     noise_log_psd0: list[float] | None = None
     dtype: str = "float64"
-    ode_input: str = "raw"               # 'raw' or 'linear' (module doc); 'raw' reads old configs
+    ode_input: OdeInput = OdeInput.RAW   # module doc; 'raw' reads old configs
 
     def __post_init__(self) -> None:
-        if self.ode_input not in ODE_INPUTS:
-            raise ValueError(f"ode_input must be one of {ODE_INPUTS}, got {self.ode_input!r}")
+        # config.json holds the word: it becomes the Enum here (a bad one: DataError).
+        self.ode_input = OdeInput.parse(self.ode_input, "model config", "ode_input")
         if self.noise_log_psd0 is None:
             from lbdu_gtsam.types import EUROC_NOISE, TUMVI_NOISE
 

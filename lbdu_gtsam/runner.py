@@ -14,47 +14,58 @@ and ``run.json`` (the options, the sequence and what was chosen).
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 import time
-import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
+from lbdu_gtsam.choices import BiasMode, Distortion, EstimatorName, InitMode, NoiseMode
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
+from lbdu_gtsam.options import EstimatorOptions
 from lbdu_gtsam.types import Sequence
 
+# The registry (open to more entries); the built-in names are :class:`EstimatorName`.
 ESTIMATORS: dict[str, str] = {
-    "msckf": "lbdu_gtsam.msckf.filter:run_msckf",
-    "smoother": "lbdu_gtsam.smoother.fixed_lag:run_smoother",
-    "batch": "lbdu_gtsam.smoother.batch:run_batch",
+    EstimatorName.MSCKF: "lbdu_gtsam.msckf.filter:run_msckf",
+    EstimatorName.SMOOTHER: "lbdu_gtsam.smoother.fixed_lag:run_smoother",
+    EstimatorName.BATCH: "lbdu_gtsam.smoother.batch:run_batch",
 }
-
-# Eqvio extrinsics and the sequence calibration must agree this well (rad, m).
-T_BC_TOL = (1e-3, 1e-3)
 
 
 @dataclass
 class RunConfig:
-    """What ``lbdu run`` was asked for; see ``lbdu run --help``."""
+    """What ``lbdu run`` was asked for; see ``lbdu run --help``. The choices accept
+    their words and become Enums (a bad word is a DataError listing the valid ones);
+    :mod:`lbdu_gtsam.config` reads and writes it as YAML."""
 
     data: Path
-    estimator: str = "msckf"
+    estimator: str = EstimatorName.MSCKF
     model: Path | None = None
-    bias: str = "raw"
-    noise: str = "fixed"
+    bias: BiasMode = BiasMode.RAW
+    noise: NoiseMode = NoiseMode.FIXED
     vision: str = "simulate"
     outage: str | None = None
-    distortion: str | None = None
+    distortion: Distortion | None = None
     seed: int = 0
-    init: str = "gt"
+    init: InitMode = InitMode.GT
     duration_s: float | None = None
-    options: dict = field(default_factory=dict)
+    options: EstimatorOptions = field(default_factory=EstimatorOptions)
     start_ns: int | None = None  # --init gt only: start at the first sample at or after this
+
+    def __post_init__(self) -> None:
+        self.bias = BiasMode.parse(self.bias, "--bias")
+        self.noise = NoiseMode.parse(self.noise, "--noise")
+        self.init = InitMode.parse(self.init, "--init")
+        if self.distortion is not None:
+            self.distortion = Distortion.parse(self.distortion, "--distortion")
+        if not isinstance(self.options, EstimatorOptions):
+            raise TypeError(f"options must be EstimatorOptions, got {type(self.options)}")
 
 
 def load_estimator(name: str) -> Callable[[EstimationProblem], EstimatorResult]:
@@ -108,23 +119,6 @@ def make_tracks(seq: Sequence, vision: str, seed: int,
     raise DataError("--vision", f"expected simulate, tracks:FILE, klt or none, got {vision!r}")
 
 
-def _extrinsics(seq: Sequence, notes: dict) -> np.ndarray | None:
-    """The file's ``T_BC`` where it comes with one, after checking it against ``seq.calib``."""
-    T_file = notes.pop("T_BC_file", None)
-    if T_file is None:
-        return None
-    from lbdu_gtsam import so3
-    T_cal = seq.calib.T_BC
-    d_rot = float(np.linalg.norm(so3.log(T_cal[:3, :3].T @ T_file[:3, :3])))
-    d_pos = float(np.linalg.norm(T_cal[:3, 3] - T_file[:3, 3]))
-    notes["T_BC_difference"] = {"rotation_rad": d_rot, "translation_m": d_pos}
-    if d_rot > T_BC_TOL[0] or d_pos > T_BC_TOL[1]:
-        warnings.warn(f"track file extrinsics differ from the sequence calibration by "
-                      f"{d_rot:.2e} rad, {d_pos:.2e} m: using the file's (the tracks were "
-                      "made with it)", stacklevel=2)
-    return np.asarray(T_file, dtype=float)
-
-
 def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[EstimationProblem, dict]:
     """The problem ``cfg`` describes and a dict of notes on what was chosen."""
     from lbdu_gtsam import initial_state
@@ -138,33 +132,34 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
     except ValueError as e:
         raise DataError("--model/--bias/--noise", str(e)) from None
     tracks, notes = make_tracks(seq, cfg.vision, cfg.seed, cfg.distortion)
-    options = dict(cfg.options)
-    T_BC = _extrinsics(seq, notes)
-    if T_BC is not None:
-        options["T_BC"] = T_BC
+    options, end_ns = cfg.options, None
+    T_file = notes.pop("T_BC_file", None)
+    if T_file is not None:
+        from lbdu_gtsam.vision.rig import file_extrinsics
+        T_BC = tuple(map(tuple, file_extrinsics(seq.calib, T_file, notes).tolist()))
+        options = dataclasses.replace(options, camera=dataclasses.replace(options.camera,
+                                                                          T_BC=T_BC))
     if cfg.vision.startswith("tracks:") and tracks.num_frames:
         # A track file may cover part of the sequence: stop where its frames end.
-        options["end_ns"] = int(tracks.frame_t_ns[-1])
+        end_ns = int(tracks.frame_t_ns[-1])
     # KLT tracked the distorted images already; other tracks get the shift here.
     track_distortion = None if cfg.vision == "klt" else cfg.distortion
     if tracks is not None and (cfg.outage or track_distortion):
         from lbdu_gtsam.vision.protocols import apply_protocols
         tracks = apply_protocols(tracks, seq.calib, seq.t0_ns, outage=cfg.outage,
                                  distortion=track_distortion)
-    if cfg.init == "gt":
+    if cfg.init == InitMode.GT:
         x0 = initial_state.from_ground_truth(seq, model, cfg.start_ns)
     elif cfg.start_ns is not None:
         raise DataError("--init", f"a start stamp needs --init gt, got {cfg.init!r}")
-    elif cfg.init == "static":
-        x0 = initial_state.static(seq, model)
     else:
-        raise DataError("--init", f"expected gt or static, got {cfg.init!r}")
+        x0 = initial_state.static(seq, model)
     if cfg.duration_s is not None:
         end = x0.t_ns + int(round(cfg.duration_s * 1e9))
-        options["end_ns"] = min(end, options.get("end_ns", end))
+        end_ns = end if end_ns is None else min(end, end_ns)
     notes.update(sequence=seq.name, dataset=seq.dataset, init=cfg.init, start_ns=x0.t_ns,
                  b0=x0.b.tolist())
-    return EstimationProblem(seq, model, tracks, x0, options), notes
+    return EstimationProblem(seq, model, tracks, x0, options, end_ns), notes
 
 
 def evaluate(seq: Sequence, result: EstimatorResult) -> dict:
@@ -213,12 +208,14 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     span_s = result.span_s(problem.x0.t_ns)
     timing = dict(result.timing_s, build_s=t_build, estimator_s=t_run, span_s=span_s,
                   realtime_factor=span_s / t_run if t_run > 0 else None)
-    config = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
-    config["options"] = {k: v for k, v in cfg.options.items()}
+    from lbdu_gtsam.config import run_config_dict, write_config
+
+    config = run_config_dict(cfg)
     diag = {k: v for k, v in result.diagnostics.items() if not isinstance(v, np.ndarray)}
     _write_json(out / "metrics.json", metrics)
     _write_json(out / "timing.json", timing)
     _write_json(out / "run.json", {"config": config, "notes": notes, "diagnostics": diag})
+    write_config(out / "config.yaml", config)
     return result, metrics
 
 

@@ -20,6 +20,7 @@ from lbdu_gtsam.cli import main
 from lbdu_gtsam.diagnose.innovations import gated, pooled, run_estimators
 from lbdu_gtsam.estimator import EstimationProblem, InitialState
 from lbdu_gtsam.imu_model import bind_raw
+from lbdu_gtsam.options import EstimatorOptions, from_mapping
 from lbdu_gtsam.sim.simulate import simulate
 from lbdu_gtsam.smoother.batch import optimize_batch
 from lbdu_gtsam.smoother.residuals import factor_residuals
@@ -44,7 +45,7 @@ def zoh_problem(duration_s: float, seed: int, sigma_px: float) -> EstimationProb
     tracks = simulate_tracks(seq, seed=seed, config=SynthConfig(outlier_fraction=0.0))
     x0 = InitialState(int(seq.imu.t_ns[0]), R[0], v[0], seq.gt.p_WB[0], np.zeros(6))
     return EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks, x0,
-                             {"sigma_px": sigma_px})
+                             from_mapping(EstimatorOptions, {"camera": {"sigma_px": sigma_px}}))
 
 
 @pytest.fixture(scope="module")

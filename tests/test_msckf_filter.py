@@ -16,6 +16,7 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.estimator import EstimationProblem, InitialState
 from lbdu_gtsam.imu_model import BoundImuModel, bind_raw, fixed_noise_psd
 from lbdu_gtsam.msckf import MsckfOptions, run_msckf
+from lbdu_gtsam.options import CameraOptions, EstimatorOptions, from_mapping
 from lbdu_gtsam.sim import simulate
 from lbdu_gtsam.types import GRAVITY_MPS2, ImuSamples, Sequence
 from lbdu_gtsam.vision.protocols import apply_protocols
@@ -64,9 +65,10 @@ def _errors(s: msckf_synth.Synthetic, res) -> np.ndarray:
                  s.p_WB[k] - res.p_WB, s.b[k] - res.b]
 
 
-def _run(s, model=None, tracks="same", x0=None, **options):
+def _run(s, model=None, tracks="same", x0=None, **msckf):
     model = model or bind_raw(s.seq.imu, s.seq.noise)
     tracks = s.tracks if isinstance(tracks, str) else tracks
+    options = EstimatorOptions(msckf=MsckfOptions(**msckf))
     return run_msckf(EstimationProblem(s.seq, model, tracks, x0 or _x0(s), options))
 
 
@@ -74,7 +76,8 @@ def test_noise_free_data_is_tracked_exactly():
     """On data integrated with the filter's own zero-order hold (``msckf_synth``):
     no model error at all, so the estimate is the truth to rounding."""
     s = msckf_synth.make(5.0, seed=3, sigma_px=0.0, imu_noise=False, n_landmarks=400)
-    res = _run(s, sigma_px=0.1)
+    res = run_msckf(EstimationProblem(s.seq, bind_raw(s.seq.imu, s.seq.noise), s.tracks, _x0(s),
+                                      EstimatorOptions(camera=CameraOptions(sigma_px=0.1))))
     e = _errors(s, res)
     assert res.diagnostics["features_used"] > 100
     assert np.abs(e).max() < 1e-9
@@ -191,7 +194,7 @@ def test_dropped_imu_samples_warn_and_do_not_diverge(nominal):
     seq = Sequence("gappy", s.seq.path, imu, s.seq.noise, s.seq.gt, s.seq.cam_t_ns, None,
                    s.seq.calib, "sim")
     with pytest.warns(UserWarning, match="gap"):
-        res = run_msckf(EstimationProblem(seq, bind_raw(imu, seq.noise), s.tracks, _x0(s), {}))
+        res = run_msckf(EstimationProblem(seq, bind_raw(imu, seq.noise), s.tracks, _x0(s)))
     assert len(res.t_ns) == s.tracks.num_frames
     assert _final_pos_err(s, res) < max(3 * err_nominal, 0.1)
 
@@ -288,9 +291,10 @@ def test_zero_velocity_updates_hold_the_still_start():
     tracks = simulate_tracks(seq, seed=0, config=SynthConfig(pixel_sigma_px=0.3))
     g = seq.gt.interpolate(np.array([seq.imu.t_ns[0]]))
     x0 = InitialState(int(seq.imu.t_ns[0]), g.R_WB[0], g.v_WB[0], g.p_WB[0], np.zeros(6))
-    runs = {name: run_msckf(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks, x0,
-                                              {"sigma_px": 0.5, **opts}))
-            for name, opts in (("with", {}), ("without", {"zupt_disparity_px": 0.0}))}
+    runs = {name: run_msckf(EstimationProblem(
+                seq, bind_raw(seq.imu, seq.noise), tracks, x0,
+                from_mapping(EstimatorOptions, {"camera": {"sigma_px": 0.5}, **opts})))
+            for name, opts in (("with", {}), ("without", {"rest": {"disparity_px": 0.0}}))}
     gt = seq.gt.interpolate(runs["with"].t_ns)
     still = np.linalg.norm(gt.v_WB, axis=1) < 1e-6
     n_rest = still.sum() - MsckfOptions().rest.frames

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import gtsam
@@ -14,10 +15,13 @@ from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, InitialState
 from lbdu_gtsam.imu_model import bind_raw
 from lbdu_gtsam.io.tum import read_tum
+from lbdu_gtsam.options import BatchOptions, EstimatorOptions, from_mapping
 from lbdu_gtsam.sim.simulate import simulate
 from lbdu_gtsam.smoother import batch
 from lbdu_gtsam.smoother.batch import run_batch
 from lbdu_gtsam.vision.synth import simulate_tracks
+
+IMU_INIT = EstimatorOptions(batch=BatchOptions(init="imu"))
 
 
 def rms_position_error(seq, t_ns, p_WB) -> float:
@@ -53,9 +57,8 @@ def test_batch_improves_on_the_fixed_lag_smoother(problem):
 def test_batch_from_imu_dead_reckoning_reaches_about_the_same_optimum(problem):
     seq = problem.seq
     short = EstimationProblem(seq, problem.model, problem.tracks, problem.x0,
-                              {"end_ns": int(problem.x0.t_ns + 8e9)})
-    from_imu = run_batch(EstimationProblem(**{**short.__dict__,
-                                              "options": {**short.options, "batch_init": "imu"}}))
+                              end_ns=int(problem.x0.t_ns + 8e9))
+    from_imu = run_batch(dataclasses.replace(short, options=IMU_INIT))
     from_fl = run_batch(short)
     assert from_imu.diagnostics["batch_init"] == "imu" and not from_imu.trajectories
     # Not bit-identical: the native IMU factors are preintegrated about each
@@ -63,8 +66,8 @@ def test_batch_from_imu_dead_reckoning_reaches_about_the_same_optimum(problem):
     np.testing.assert_allclose(from_imu.p_WB, from_fl.p_WB, atol=1e-2)
     e_imu, e_fl = (rms_position_error(seq, r.t_ns, r.p_WB) for r in (from_imu, from_fl))
     assert abs(e_imu - e_fl) < 2e-3
-    with pytest.raises(DataError, match="batch_init"):
-        run_batch(EstimationProblem(**{**short.__dict__, "options": {"batch_init": "x"}}))
+    with pytest.raises(DataError, match="'batch.init': expected one of smoother, imu"):
+        from_mapping(EstimatorOptions, {"batch": {"init": "x"}})
 
 
 @pytest.mark.parametrize("estimator", ["smoother", "batch"])
@@ -109,8 +112,8 @@ class DivergingLM:
 
 
 def test_batch_returns_its_initial_values_when_lm_diverges(problem, monkeypatch):
-    short = EstimationProblem(problem.seq, problem.model, problem.tracks, problem.x0,
-                              {"end_ns": int(problem.x0.t_ns + 4e9), "batch_init": "imu"})
+    short = EstimationProblem(problem.seq, problem.model, problem.tracks, problem.x0, IMU_INIT,
+                              int(problem.x0.t_ns + 4e9))
     good = run_batch(short)
     monkeypatch.setattr(batch.gtsam, "LevenbergMarquardtOptimizer", DivergingLM)
     res = run_batch(short)

@@ -16,10 +16,13 @@ from lbdu_gtsam.estimator import EstimationProblem, InitialState
 from lbdu_gtsam.factors.preintegration import (imu_params, imu_segments, preintegrate,
                                                to_gtsam_bias)
 from lbdu_gtsam.imu_model import BoundImuModel, bind_raw, fixed_noise_psd
+from lbdu_gtsam.options import CameraOptions, EstimatorOptions
 from lbdu_gtsam.sim.simulate import simulate
 from lbdu_gtsam.smoother import fixed_lag
 from lbdu_gtsam.smoother.fixed_lag import FixedLagVio, run_smoother
 from lbdu_gtsam.vision.synth import SynthConfig, simulate_tracks
+
+SIGMA_005 = EstimatorOptions(camera=CameraOptions(sigma_px=0.05))
 
 
 def gt_start(seq) -> InitialState:
@@ -54,8 +57,8 @@ def test_tracks_the_truth_on_perfect_data(perfect):
     model = bind_raw(seq.imu, seq.noise)
     # The IMU factors' zero-order hold is not exact for the simulator's continuous
     # motion (IMU alone drifts ~1 cm here); a tight 0.05 px lets vision dominate.
-    res = run_smoother(EstimationProblem(seq, model, tracks, gt_start(seq), {"sigma_px": 0.05}))
-    imu = run_smoother(EstimationProblem(seq, model, None, gt_start(seq), {}))
+    res = run_smoother(EstimationProblem(seq, model, tracks, gt_start(seq), SIGMA_005))
+    imu = run_smoother(EstimationProblem(seq, model, None, gt_start(seq)))
     err = position_errors(seq, res.t_ns, res.p_WB)
     t_s, p_s, _ = res.trajectories["smoothed"]
     assert res.diagnostics["resets"] == 0
@@ -88,10 +91,10 @@ def test_learned_bias_ode_and_learned_noise_run(perfect):
     raw = bind_raw(seq.imu, seq.noise)
     model = BoundImuModel(seq.imu, DecayingBias(100.0), psd, raw.bias_walk_psd)
     # The true bias is zero, a fixed point of the ODE: the estimate must stay at it.
-    opts = {"sigma_px": 0.05, "end_ns": int(seq.imu.t_ns[0] + 8e9)}
-    res = run_smoother(EstimationProblem(seq, model, tracks, gt_start(seq), opts))
+    end_ns = int(seq.imu.t_ns[0] + 8e9)
+    res = run_smoother(EstimationProblem(seq, model, tracks, gt_start(seq), SIGMA_005, end_ns))
     assert res.diagnostics["imu_factor"] == "learned" and res.diagnostics["resets"] == 0
-    assert res.t_ns[-1] == opts["end_ns"]
+    assert res.t_ns[-1] == end_ns
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 1e-2
     assert np.abs(res.b).max() < 1e-2
 
@@ -100,8 +103,7 @@ def test_outage_error_grows_then_recovers(noisy):
     seq, tracks = noisy
     t_s = (tracks.frame_t_ns - seq.t0_ns) * 1e-9
     out = tracks.keep_frames(~((t_s >= 8.0) & (t_s < 13.0)))
-    res = run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), out, gt_start(seq),
-                                         {}))
+    res = run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), out, gt_start(seq)))
     kf_s = (res.t_ns - seq.t0_ns) * 1e-9
     # IMU-only keyframes keep the window moving through the 5 s without features.
     gap = np.diff(kf_s[(kf_s > 8.0) & (kf_s < 13.0)])
@@ -142,7 +144,7 @@ def test_recovers_from_a_raising_estimate(perfect, monkeypatch):
     FailingSmoother.calls = 0
     monkeypatch.setattr(fixed_lag.gtsam, "IncrementalFixedLagSmoother", FailingSmoother)
     res = run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
-                                         gt_start(seq), {"sigma_px": 0.05}))
+                                         gt_start(seq), SIGMA_005))
     assert res.diagnostics["resets"] == 1
     assert "mock: VariableIndex" in res.diagnostics["reset_reasons"][0]
     assert len(res.t_ns) == res.diagnostics["keyframes"]
@@ -154,7 +156,7 @@ def run_with_injected_factors(perfect, make_factors, at: int = 40):
     values) handed to it just before keyframe ``at``; the result and the truth."""
     seq, tracks = perfect
     vio = FixedLagVio(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
-                                        gt_start(seq), {"sigma_px": 0.05}))
+                                        gt_start(seq), SIGMA_005))
     step = vio.step
 
     def injecting_step(n):
@@ -235,7 +237,7 @@ def run_poisoned(perfect, monkeypatch, forever: bool):
     FailingSmoother.calls, PoisonedSmoother.forever = 0, forever
     monkeypatch.setattr(fixed_lag.gtsam, "IncrementalFixedLagSmoother", PoisonedSmoother)
     return run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
-                                          gt_start(seq), {"sigma_px": 0.05})), seq
+                                          gt_start(seq), SIGMA_005)), seq
 
 
 def test_resets_on_a_non_finite_estimate(perfect, monkeypatch):
@@ -279,7 +281,7 @@ def test_resets_on_an_implausible_estimate(perfect):
     window converge to a finite but impossible state: reset, then track again."""
     seq, tracks = perfect
     vio = FixedLagVio(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
-                                        gt_start(seq), {"sigma_px": 0.05}))
+                                        gt_start(seq), SIGMA_005))
     step = vio.step
 
     def step_with_absurd_factor(n):

@@ -14,9 +14,11 @@ from gtsam.symbol_shorthand import V, X
 
 from lbdu_gtsam.estimator import EstimationProblem, InitialState
 from lbdu_gtsam.imu_model import bind_raw
+from lbdu_gtsam.options import EstimatorOptions, from_mapping
 from lbdu_gtsam.sim.simulate import simulate
 from lbdu_gtsam.smoother.graph import GraphOptions, rest_factors
 from lbdu_gtsam.smoother.fixed_lag import run_smoother
+from lbdu_gtsam.vision.motion import RestOptions
 from lbdu_gtsam.vision.synth import SynthConfig, simulate_tracks
 
 
@@ -30,14 +32,14 @@ def resting_start():
 
 
 def test_rest_factors_are_gtsams_own_with_the_stated_sigmas():
-    opts = GraphOptions()
-    prior, between = rest_factors(4, True, opts)
+    opts, sigma_mps = GraphOptions(), RestOptions().sigma_mps
+    prior, between = rest_factors(4, True, opts, sigma_mps)
     assert isinstance(prior, gtsam.PriorFactorVector)
     assert isinstance(between, gtsam.BetweenFactorPose3)
-    assert len(rest_factors(4, False, opts)) == 1
-    assert len(rest_factors(4, True, GraphOptions(zupt_between=False))) == 1
+    assert len(rest_factors(4, False, opts, sigma_mps)) == 1
+    assert len(rest_factors(4, True, GraphOptions(zupt_between=False), sigma_mps)) == 1
     v = gtsam.Values()
-    v.insert(V(4), np.array([opts.rest.sigma_mps, 0.0, 0.0]))
+    v.insert(V(4), np.array([sigma_mps, 0.0, 0.0]))
     T = gtsam.Pose3(gtsam.Rot3.Rz(opts.zupt_rot_rad), np.array([0.0, 2 * opts.zupt_pos_m, 0.0]))
     v.insert(X(3), T)
     v.insert(X(4), T.compose(gtsam.Pose3(gtsam.Rot3.Rz(opts.zupt_rot_rad), np.zeros(3))))
@@ -51,9 +53,10 @@ def test_rest_factors_stop_the_drift_at_rest(resting_start):
     model = bind_raw(seq.imu, seq.noise)
     # The tracks' noise is 0.3 px; 0.5 px stated keeps the rest test (2 sigma_px = 1 px)
     # above the noise, which the undistortion enlarges towards the image border.
-    runs = {name: run_smoother(EstimationProblem(seq, model, tracks, x0,
-                                                 {"sigma_px": 0.5, **opts}))
-            for name, opts in (("with", {}), ("without", {"zupt_disparity_px": 0.0}))}
+    runs = {name: run_smoother(EstimationProblem(
+                seq, model, tracks, x0,
+                from_mapping(EstimatorOptions, {"camera": {"sigma_px": 0.5}, **opts})))
+            for name, opts in (("with", {}), ("without", {"rest": {"disparity_px": 0.0}}))}
     gt = seq.gt.interpolate(runs["with"].t_ns)
     still = np.linalg.norm(gt.v_WB, axis=1) < 1e-6
     err = {k: (np.linalg.norm(r.p_WB - gt.p_WB, axis=1), np.linalg.norm(r.v_WB - gt.v_WB, axis=1))

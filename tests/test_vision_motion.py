@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.msckf import MsckfOptions
+from lbdu_gtsam.options import EstimatorOptions, from_mapping
 from lbdu_gtsam.sim.simulate import simulate
-from lbdu_gtsam.smoother.graph import GraphOptions
 from lbdu_gtsam.vision.motion import (RestOptions, at_rest, matched_observations, rest_frames,
                                       rest_threshold_px)
 from lbdu_gtsam.vision.synth import SynthConfig, simulate_tracks
@@ -72,10 +73,11 @@ def test_fires_only_while_the_simulated_platform_stands_still():
     assert not rest[:5].any()
 
 
-def test_both_estimators_read_the_same_zupt_options():
-    options = {"zupt_frames": 12, "zupt_sigma_mps": 0.05, "zupt_between": False, "sigma_px": 0.7}
-    expected = RestOptions(frames=12, sigma_mps=0.05)
-    msckf, graph = MsckfOptions.from_dict(options), GraphOptions.from_options(options)
-    assert msckf.rest == graph.rest == expected
-    assert msckf.sigma_px == graph.sigma_px == 0.7 and graph.zupt_between is False
-    assert not RestOptions.from_options({"zupt_disparity_px": 0.0}).enabled
+def test_one_rest_section_for_both_estimators_and_no_old_flat_keys():
+    opts = from_mapping(EstimatorOptions, {"rest": {"frames": 12, "sigma_mps": 0.05},
+                                           "smoother": {"zupt_between": False}})
+    assert opts.rest == RestOptions(frames=12, sigma_mps=0.05)
+    assert opts.smoother.zupt_between is False and opts.msckf == MsckfOptions()
+    assert not from_mapping(RestOptions, {"disparity_px": 0.0}).enabled
+    with pytest.raises(DataError, match="unknown key 'zupt_frames'; valid keys: msckf, smoother"):
+        from_mapping(EstimatorOptions, {"zupt_frames": 12})

@@ -52,7 +52,9 @@ def run(args: argparse.Namespace) -> int:
     if args.vision:
         if args.vision.startswith("tracks:") and len(data) > 1:
             raise DataError("--vision", "a track file belongs to one sequence; pass one --data")
-        options = {} if args.sigma_px is None else {"sigma_px": args.sigma_px}
+        from lbdu_gtsam.options import CameraOptions, EstimatorOptions
+        options = (EstimatorOptions() if args.sigma_px is None else
+                   EstimatorOptions(camera=CameraOptions(sigma_px=args.sigma_px)))
         vo = innovations.VisionOptions(
             args.vision, tuple(e.strip() for e in args.estimators.split(",") if e.strip()),
             args.seed, args.duration, options, args.alpha)

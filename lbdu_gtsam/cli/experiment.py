@@ -5,8 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+# Each flag's place in the config file (lbdu_gtsam.config.ExperimentFile); a flag given wins.
+FLAG_KEYS = {"name": "experiment", "data": "data", "model": "imu.models",
+             "repeats": "grid.repeats", "duration": "grid.duration_s",
+             "outage_start": "protocols.outage_start_s", "executor": "executor.kind",
+             "workers": "executor.workers", "ray_address": "executor.ray_address"}
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from lbdu_gtsam.choices import Executor
     from lbdu_gtsam.eval.experiments import EXPERIMENTS, OUTAGE_START_S
 
     names = "\n".join(f"  {e.name}: {e.doc}" for e in EXPERIMENTS.values())
@@ -16,24 +23,28 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "IMU modes and repeats. Writes config.json, cells/<key>/ (each run's "
                        "trajectory.tum, metrics.json, cov_diag.npy, timing.json, series.npz), "
                        "metrics.json, tables.md and figures/*.png|pdf into --out. A rerun into "
-                       "the same --out skips finished cells.\n\nexperiments:\n" + names)
-    p.add_argument("name", choices=sorted(EXPERIMENTS))
-    p.add_argument("--data", required=True, type=Path,
+                       "the same --out skips finished cells. Settings come from the defaults, "
+                       "then --config, then the flags given.\n\nexperiments:\n" + names)
+    p.add_argument("name", nargs="?", choices=sorted(EXPERIMENTS),
+                   help="the experiment (or experiment: in --config)")
+    p.add_argument("--config", type=Path, metavar="YAML",
+                   help="experiment config file (lbdu_gtsam.config); flags given override it")
+    p.add_argument("--data", type=Path,
                    help="root holding euroc/ and/or tumvi/, or one sequence folder")
     p.add_argument("--model", action="append", metavar="[DATASET=]RUN_DIR",
                    help="model directory from `lbdu train`, for every dataset or, as "
                    "euroc=DIR / tumvi=DIR, for one (repeatable)")
     p.add_argument("--out", required=True, type=Path, help="run directory")
-    p.add_argument("--repeats", type=int, default=3,
+    p.add_argument("--repeats", type=int,
                    help="repeats (seeds of the semi-synthetic vision; default 3)")
     p.add_argument("--estimators", help="comma-separated (default: the experiment's, "
                    "msckf,smoother; filter-vs-smoother adds batch)")
     p.add_argument("--sequences", help="comma-separated sequence names (short names like "
                    "MH_04 or room2 work); default: the experiment's test sequences")
     p.add_argument("--duration", type=float, metavar="S", help="stop each run S s after its start")
-    p.add_argument("--outage-start", type=float, default=OUTAGE_START_S, metavar="S",
+    p.add_argument("--outage-start", type=float, metavar="S",
                    help=f"outage start, s from the sequence start (default {OUTAGE_START_S:g})")
-    p.add_argument("--executor", default="local", choices=["local", "ray"],
+    p.add_argument("--executor", choices=Executor.values(),
                    help="local process pool (default) or Ray")
     p.add_argument("--ray-address", help="Ray cluster to join (default: start a local one)")
     p.add_argument("--workers", type=int, help="parallel cells (default: the CPU count)")
@@ -46,9 +57,9 @@ def _csv(s: str | None) -> list[str] | None:
 
 def _command(args: argparse.Namespace) -> list[str]:
     """The command line equivalent to ``args`` (what config.json records to rerun)."""
-    cmd = ["lbdu", "experiment", args.name]
-    for flag in ("data", "model", "out", "repeats", "estimators", "sequences", "duration",
-                 "outage_start", "executor", "ray_address", "workers"):
+    cmd = ["lbdu", "experiment"] + ([args.name] if args.name else [])
+    for flag in ("config", "data", "model", "out", "repeats", "estimators", "sequences",
+                 "duration", "outage_start", "executor", "ray_address", "workers"):
         v = getattr(args, flag)
         for x in (v if isinstance(v, list) else [v]):
             if x is not None:
@@ -57,13 +68,20 @@ def _command(args: argparse.Namespace) -> list[str]:
 
 
 def main(args: argparse.Namespace) -> int:
+    from lbdu_gtsam.config import load_experiment_file
     from lbdu_gtsam.eval.experiments import parse_models, run_experiment
 
-    res = run_experiment(args.name, args.data, args.out, models=parse_models(args.model),
-                         repeats=args.repeats, estimators=_csv(args.estimators),
-                         sequences=_csv(args.sequences), duration_s=args.duration,
-                         outage_start_s=args.outage_start, executor=args.executor,
-                         workers=args.workers, ray_address=args.ray_address,
+    flags = {key: getattr(args, name) for name, key in FLAG_KEYS.items()}
+    flags.update({"grid.estimators": _csv(args.estimators), "grid.sequences": _csv(args.sequences)})
+    ef = load_experiment_file(args.config, flags)
+    grid, ex = ef.grid, ef.executor
+    res = run_experiment(ef.experiment, ef.data, args.out,
+                         models=parse_models(list(ef.imu.models)), repeats=grid.repeats,
+                         estimators=list(grid.estimators) if grid.estimators else None,
+                         sequences=list(grid.sequences) if grid.sequences else None,
+                         duration_s=grid.duration_s,
+                         outage_start_s=ef.protocols.outage_start_s, executor=ex.kind.value,
+                         workers=ex.workers, ray_address=ex.ray_address, options=ef.options,
                          argv=_command(args))
     print(f"{len(res.results)} cells done ({res.skipped} cached), {len(res.failed)} failed "
           f"-> {args.out / 'tables.md'}")

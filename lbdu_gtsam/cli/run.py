@@ -5,28 +5,53 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+# Each flag's place in the config file (lbdu_gtsam.config.RunFile); a flag given wins.
+FLAG_KEYS = {"data": "data", "estimator": "estimator", "model": "imu.model", "bias": "imu.bias",
+             "noise": "imu.noise", "vision": "vision.source", "seed": "vision.seed",
+             "outage": "protocols.outage", "distortion": "protocols.distortion",
+             "init": "init.mode", "duration": "duration_s",
+             "sigma_px": "options.camera.sigma_px", "window": "options.msckf.window"}
+
+
+class _PrintConfig(argparse.Action):
+    """``--print-config``: the full default config as YAML on stdout, then exit."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        from lbdu_gtsam.config import RunFile, dump_yaml
+        from lbdu_gtsam.options import to_mapping
+
+        print(dump_yaml(to_mapping(RunFile())), end="")
+        parser.exit(0)
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from lbdu_gtsam.choices import BiasMode, Distortion, InitMode, NoiseMode
     from lbdu_gtsam.runner import ESTIMATORS
 
     p = sub.add_parser("run", help="run an estimator (filter, smoother) on a sequence",
                        description="Build one estimation problem and run an estimator on it. "
-                       "Writes trajectory.tum, metrics.json, cov_diag.npy, timing.json, run.json.")
-    p.add_argument("--estimator", default="msckf", choices=sorted(ESTIMATORS))
-    p.add_argument("--data", required=True, type=Path, help="ASL sequence folder")
+                       "Writes trajectory.tum, metrics.json, cov_diag.npy, timing.json, run.json "
+                       "and config.yaml (the resolved config: --config it to repeat the run). "
+                       "Settings come from the defaults, then --config, then the flags given.")
+    p.add_argument("--config", type=Path, metavar="YAML",
+                   help="run config file (see --print-config); flags given override it")
+    p.add_argument("--print-config", action=_PrintConfig, nargs=0,
+                   help="print the full default config (YAML) and exit")
+    p.add_argument("--estimator", choices=sorted(ESTIMATORS), help="default msckf")
+    p.add_argument("--data", type=Path, help="ASL sequence folder (or data: in --config)")
     p.add_argument("--model", type=Path, help="model directory from `lbdu train` "
                    "(needed unless --bias raw --noise fixed)")
-    p.add_argument("--bias", default="raw", choices=["raw", "learned"],
-                   help="random-walk bias or the learned bias ODE")
-    p.add_argument("--noise", default="fixed", choices=["fixed", "learned"],
-                   help="datasheet noise densities or the learned uncertainty model")
-    p.add_argument("--vision", default="simulate",
-                   help="simulate | tracks:FILE (saved tracks or EqVIO csv) | klt | none")
+    p.add_argument("--bias", choices=BiasMode.values(),
+                   help="random-walk bias or the learned bias ODE (default raw)")
+    p.add_argument("--noise", choices=NoiseMode.values(),
+                   help="datasheet noise densities or the learned uncertainty model (default fixed)")
+    p.add_argument("--vision",
+                   help="simulate (default) | tracks:FILE (saved tracks or EqVIO csv) | klt | none")
     p.add_argument("--outage", metavar="S:D", help="drop all features from S s for D s")
-    p.add_argument("--distortion", choices=["paper"], help="the paper's pixel-shift ramp")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic tracks")
-    p.add_argument("--init", default="gt", choices=["gt", "static"],
-                   help="initial state from ground truth or a static alignment")
+    p.add_argument("--distortion", choices=Distortion.values(), help="the paper's pixel-shift ramp")
+    p.add_argument("--seed", type=int, help="seed of the synthetic tracks (default 0)")
+    p.add_argument("--init", choices=InitMode.values(),
+                   help="initial state from ground truth (default) or a static alignment")
     p.add_argument("--duration", type=float, metavar="S", help="stop S s after the start")
     p.add_argument("--sigma-px", type=float, help="feature noise std in px (default 1)")
     p.add_argument("--window", type=int, help="MSCKF clone window (default 10)")
@@ -35,14 +60,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from lbdu_gtsam.runner import RunConfig, run
+    from lbdu_gtsam.config import load_run_file, to_run_config
+    from lbdu_gtsam.runner import run
 
-    options = {k: v for k, v in (("sigma_px", args.sigma_px), ("window", args.window))
-               if v is not None}
-    cfg = RunConfig(data=args.data, estimator=args.estimator, model=args.model, bias=args.bias,
-                    noise=args.noise, vision=args.vision, outage=args.outage,
-                    distortion=args.distortion, seed=args.seed, init=args.init,
-                    duration_s=args.duration, options=options)
+    flags = {key: getattr(args, name) for name, key in FLAG_KEYS.items()}
+    cfg = to_run_config(load_run_file(args.config, flags))
     result, metrics = run(cfg, args.out)
     line = f"{len(result.t_ns)} estimates -> {args.out}"
     if "ape_m" in metrics:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from lbdu_gtsam.choices import OdeInput
+
     p = sub.add_parser("train", help="train bias ODE, uncertainty model and Linear baseline")
     p.add_argument("--data", required=True, help="dataset root holding the split's sequence folders")
     p.add_argument("--dataset", required=True, choices=["euroc", "tumvi"])
@@ -18,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--init", default=None, metavar="MODEL_DIR",
                    help="start from this model directory's bias ODE and Linear weights "
                         "(same split and preset), e.g. with --stages noise")
-    p.add_argument("--ode-input", default="linear", choices=["linear", "raw"],
+    p.add_argument("--ode-input", default="linear", choices=OdeInput.values(),
                    help="what the learned bias is subtracted from: the fitted Linear "
                         "calibration A u~ + c (default) or the raw samples (the paper)")
     p.add_argument("--seed", type=int, default=0)

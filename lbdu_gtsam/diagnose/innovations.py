@@ -45,6 +45,7 @@ from lbdu_gtsam.diagnose import stats
 from lbdu_gtsam.diagnose.calibration import GRAVITY_TERM, ImuCalibration
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import Innovations
+from lbdu_gtsam.options import EstimatorOptions
 from lbdu_gtsam.types import Sequence
 
 GATE_QUANTILE = 0.95
@@ -56,14 +57,14 @@ ESTIMATORS = ("msckf", "smoother", "batch")
 @dataclass(frozen=True)
 class VisionOptions:
     """``vision``: the runner's ``--vision`` (simulate, tracks:FILE, klt);
-    ``options``: estimator options (``sigma_px`` ...); ``duration_s``: stop the
+    ``options``: the estimators' settings; ``duration_s``: stop the
     estimators this long after the start (None: the whole sequence)."""
 
     vision: str = "simulate"
     estimators: tuple[str, ...] = ESTIMATORS
     seed: int = 0
     duration_s: float | None = None
-    options: dict = field(default_factory=dict)
+    options: EstimatorOptions = field(default_factory=EstimatorOptions)
     alpha: float = 0.01
 
     def __post_init__(self) -> None:
@@ -151,7 +152,7 @@ def _problem(seq: Sequence, vo: VisionOptions, model_dir: str | Path | None, mod
     cfg = RunConfig(data=seq.path, model=Path(model_dir) if learned else None,
                     bias="learned" if learned else "raw", noise="learned" if learned else "fixed",
                     vision=vo.vision, seed=vo.seed, duration_s=vo.duration_s,
-                    options=dict(vo.options), start_ns=start_ns)
+                    options=vo.options, start_ns=start_ns)
     return build_problem(cfg, seq)
 
 
@@ -195,7 +196,8 @@ def fix_before_after(seq: Sequence, calib: ImuCalibration, vo: VisionOptions,
         raise DataError("--vision", "the VIO before/after needs feature tracks (not 'none')")
     corrected, _ = _problem(with_imu(seq, calib), dataclasses.replace(vo, vision="none"),
                             model_dir, mode, start_ns)
-    after = dataclasses.replace(corrected, tracks=before.tracks, options=dict(before.options))
+    after = dataclasses.replace(corrected, tracks=before.tracks, options=before.options,
+                                end_ns=before.end_ns)
     notes = {"model": _model_note(mode),
              "applied": [n for n, _ in calib.terms if n != GRAVITY_TERM],
              "not_applied": [n for n, _ in calib.terms if n == GRAVITY_TERM]}
@@ -249,7 +251,7 @@ def run_estimators(problem, estimators: tuple[str, ...], alpha: float = 0.01,
         entry: dict = {"sequence": problem.seq.name, "estimator": name, "notes": dict(notes or {})}
         if name == "msckf":
             res = load_estimator(name)(problem)
-            gate_on = bool(problem.options.get("chi2_gate", True))
+            gate_on = problem.options.msckf.chi2_gate
             entry["msckf"] = msckf_statistics(res.innovations, gate_on, alpha)
             entry["notes"]["covers"] = "every feature tested at the gate, whole run"
         elif name == "smoother":

@@ -59,7 +59,7 @@ def measure(seq_dir: Path, model_dir: Path | None) -> dict:
         t_bind = time.perf_counter() - t0
         x0 = from_ground_truth(seq, bound)
         cpu0 = time.process_time()
-        res = run_msckf(EstimationProblem(seq, bound, tracks, x0, {}))
+        res = run_msckf(EstimationProblem(seq, bound, tracks, x0))
         cpu = time.process_time() - cpu0
         span = res.span_s(x0.t_ns)
         t = res.timing_s

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -29,42 +29,33 @@ from lbdu_gtsam.msckf import update as upd
 from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise, transition
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
 from lbdu_gtsam.vision.motion import RestOptions, at_rest
+from lbdu_gtsam.vision.rig import EstimatorCamera
 
 
 @dataclass(frozen=True)
 class MsckfOptions:
-    """Filter settings, read from ``problem.options`` by field name.
+    """Filter settings (``problem.options.msckf``).
 
-    ``window`` clones (the paper's W=10); ``sigma_px`` feature noise in px (isotropic
-    in the image, mapped through the undistortion per observation); ``min_track_obs``
+    ``window`` clones (the paper's W=10); ``min_track_obs``
     observations needed to use a track; ``max_update_features`` caps the features of
     one update, longest tracks first (as OpenVINS' ``max_msckf_in_update``);
     ``init_sigma`` initial std of ``[theta rad, v m/s, p m, b_g rad/s, b_a m/s^2]``; ``imu_gap_factor``: an IMU interval longer than this times the
     median is reported as a gap (it is still integrated). Zero-velocity update:
-    when the camera is at rest by ``rest`` (:class:`~lbdu_gtsam.vision.motion.RestOptions`,
-    shared with the smoother, options ``zupt_*``), ``v = 0`` is applied with std
+    when the camera is at rest by ``problem.options.rest`` (:class:`~lbdu_gtsam.vision.motion.RestOptions`,
+    shared with the smoother), ``v = 0`` is applied with std
     ``rest.sigma_mps``; at rest the features have no parallax, so without it the
     filter would drift on the IMU alone (EuRoC starts with seconds standing still). ``store_cov`` keeps the
     full 15x15 IMU covariance per output in ``diagnostics['P_imu']`` (for NEES).
+    The feature noise ``sigma_px`` is the camera's (``problem.options.camera``).
     """
 
     window: int = 10
-    sigma_px: float = 1.0
     min_track_obs: int = 3
     max_update_features: int = 60
     chi2_gate: bool = True
     init_sigma: tuple[float, float, float, float, float] = (0.01, 0.05, 0.01, 0.01, 0.1)
     imu_gap_factor: float = 2.5
-    rest: RestOptions = field(default_factory=RestOptions)
     store_cov: bool = False
-
-    @classmethod
-    def from_dict(cls, options: dict) -> "MsckfOptions":
-        names = {f.name for f in fields(cls)} - {"rest"}
-        kw = {k: v for k, v in options.items() if k in names}
-        if "init_sigma" in kw:
-            kw["init_sigma"] = tuple(float(s) for s in kw["init_sigma"])
-        return cls(rest=RestOptions.from_options(options), **kw)
 
 
 class _Timer:
@@ -195,18 +186,9 @@ def _frames(problem: EstimationProblem, start_ns: int, end_ns: int) -> list[tupl
 
 def run_msckf(problem: EstimationProblem) -> EstimatorResult:
     """Run the MSCKF over ``problem``; estimates at each processed camera stamp."""
-    opts = MsckfOptions.from_dict(problem.options)
-    seq, x0 = problem.seq, problem.x0
-    calib = seq.calib
-    T_BC = np.asarray(problem.options.get("T_BC", calib.T_BC if calib is not None else np.eye(4)))
-    if problem.tracks is not None and calib is None and "fx" not in problem.options:
-        raise DataError(seq.path, "feature tracks given but no camera calibration (fx, T_BC)")
-    fx = float(problem.options.get("fx", calib.intrinsics[0] if calib is not None else 1.0))
-    if not opts.sigma_px > 0:
-        raise DataError("options", f"expected sigma_px > 0, got {opts.sigma_px!r}",
-                        field="sigma_px")
-    # An ``fx`` option (tests, calibration-free tracks) means a distortion-free pinhole.
-    whitener = _whitener(calib if "fx" not in problem.options else None, fx, opts.sigma_px)
+    opts, rest = problem.options.msckf, problem.options.rest
+    x0 = problem.x0
+    cam = problem.camera("the MSCKF's feature updates") if problem.tracks is not None else None
 
     imu = problem.model.imu
     n_gaps = _check_imu(np.asarray(imu.t_ns, dtype=np.int64), imu.gyro_radps, imu.accel_mps2,
@@ -218,11 +200,10 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
     prop = _Propagator(problem, state, timer)
 
     t_start = time.perf_counter()
-    # ``end_ns`` (shared runner option): stop there, e.g. for ``lbdu run --duration``.
-    end_ns = min(prop.end_ns, int(problem.options.get("end_ns", prop.end_ns)))
-    frames = _frames(problem, prop.now, end_ns)
-    obs = (_Observations(problem.tracks, [fi for fi, _ in frames if fi >= 0], whitener,
-                         opts.rest.frames) if problem.tracks is not None else None)
+    # ``problem.end_ns``: stop there, e.g. for ``lbdu run --duration``.
+    frames = _frames(problem, prop.now, problem.stop_ns(prop.end_ns))
+    obs = (_Observations(problem.tracks, [fi for fi, _ in frames if fi >= 0], _whitener(cam),
+                         rest.frames) if cam is not None else None)
     timer.add("update", t_start)
     tests: list[tuple] = []   # per update: (t_ns, track ids, chi2, dof, accepted)
     diag = {"imu_gaps": n_gaps, "nan_observations": 0, "duplicate_observations": 0,
@@ -237,10 +218,10 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
         if fi >= 0:
             t0 = time.perf_counter()
             obs.add(fi, clone_id, diag)
-            if opts.rest.enabled and obs.at_rest(clone_id, fx, opts):
-                _zero_velocity_update(state, opts.rest.sigma_mps ** 2, diag)
+            if rest.enabled and obs.at_rest(clone_id, cam, rest):
+                _zero_velocity_update(state, rest.sigma_mps ** 2, diag)
             tids, selected = obs.select(state, clone_id, opts, diag)
-            test = _update(state, tids, obs.gather(selected), T_BC, opts, diag) if tids else None
+            test = _update(state, tids, obs.gather(selected), cam.T_BC, opts, diag) if tids else None
             if test is not None:
                 tests.append(test)
             timer.add("update", t0)
@@ -281,9 +262,10 @@ def _innovations(tests: list[tuple]) -> Innovations:
                        cat(1, np.int64), cat(2, float), cat(3, np.int64), cat(4, bool))
 
 
-def _whitener(calib, fx: float, sigma_px: float):
+def _whitener(cam: EstimatorCamera):
     """Per-observation 2x2 whitener of normalized-coordinate residuals:
-    ``D / sigma_px``, ``D = d uv / d xy`` of the camera model (``fx I`` without one)."""
+    ``D / sigma_px``, ``D = d uv / d xy`` of the camera model (``fx I`` for a pinhole)."""
+    calib, fx, sigma_px = cam.calib, cam.fx, cam.sigma_px
     if calib is None:
         return lambda xy: np.broadcast_to(fx / sigma_px * np.eye(2), (len(xy), 2, 2))
     from lbdu_gtsam.vision.camera import distort_jacobian
@@ -343,17 +325,17 @@ class _Observations:
         for c in [c for c in self.recent if c < clone_id - self.rest_frames]:
             del self.recent[c]
 
-    def at_rest(self, clone_id: int, fx: float, opts: MsckfOptions) -> bool:
+    def at_rest(self, clone_id: int, cam: EstimatorCamera, rest: RestOptions) -> bool:
         """:func:`~lbdu_gtsam.vision.motion.at_rest` on the tracks seen now and
         ``rest.frames`` frames ago (since their last update)."""
-        past = clone_id - opts.rest.frames
+        past = clone_id - rest.frames
         ids, rows = self.recent[clone_id]
         ids_then, rows_then = self.recent.get(past, (ids[:0], rows[:0]))
         _, i, j = np.intersect1d(ids, ids_then, assume_unique=True, return_indices=True)
         # Seen then and now, and not used in between: one list since ``past``.
         same = [n for n, tid in enumerate(ids[i].tolist()) if self.pending[tid][0][0] <= past]
-        return at_rest(self.table[rows_then[j[same]], 1:3], self.table[rows[i[same]], 1:3], fx,
-                       sigma_px=opts.sigma_px, rest=opts.rest)
+        return at_rest(self.table[rows_then[j[same]], 1:3], self.table[rows[i[same]], 1:3],
+                       cam.fx, sigma_px=cam.sigma_px, rest=rest)
 
     def select(self, state: MsckfState, clone_id: int, opts: MsckfOptions,
                diag: dict) -> tuple[list[int], list[list[tuple[int, int]]]]:

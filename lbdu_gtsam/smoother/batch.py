@@ -4,7 +4,7 @@ The same keyframes and IMU factors as the fixed-lag smoother
 (:mod:`lbdu_gtsam.smoother.graph`) with priors on the first keyframe; vision is
 one smart factor per *whole* track (no window cuts it), and the same rest factors
 (:func:`~lbdu_gtsam.smoother.graph.rest_factors`). Initial values
-(``batch_init``): ``"smoother"`` (default) runs the fixed-lag smoother first and
+(``problem.options.batch.init``): ``"smoother"`` (default) runs the fixed-lag smoother first and
 starts from its smoothed trajectory; ``"imu"`` dead-reckons from the initial state.
 The IMU factors are preintegrated about the initial bias estimates; the learned
 factors re-roll their ODE when LM moves a bias far enough
@@ -23,7 +23,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from lbdu_gtsam import so3
-from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.choices import BatchInit
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
 from lbdu_gtsam.smoother.fixed_lag import FixedLagVio, camera_for
@@ -31,27 +31,23 @@ from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, implausible_state,
                                        keyframe_schedule, nav_from_state, prior_factors,
                                        resolve_imu_factor, rest_factors, rest_keyframes)
 
-BATCH_INITS = ("smoother", "imu")
 
 
 def _initial_states(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t: np.ndarray
                     ) -> tuple[list[gtsam.NavState], list[gtsam.imuBias.ConstantBias], dict]:
     """Initial nav states and biases at every keyframe, and what made them."""
-    init = problem.options.get("batch_init", "smoother")
-    if init not in BATCH_INITS:
-        raise DataError("options", f"batch_init must be one of {BATCH_INITS}, got {init!r}",
-                        field="batch_init")
+    init = problem.options.batch.init
     x0 = problem.x0
     nav = [nav_from_state(x0.R_WB, x0.p_WB, x0.v_WB)]
     bias = [to_gtsam_bias(x0.b)]
     extra: dict = {"batch_init": init}
-    if init == "smoother":
+    if init == BatchInit.SMOOTHER:
         fl = FixedLagVio(problem)
         extra["fixed_lag"] = fl.run()
         done, navs, biases = fl.smoothed_states()
         by_kf = dict(zip(done, zip(navs, biases)))
     for n in range(1, len(kf_t)):
-        if init == "smoother" and n in by_kf:
+        if init == BatchInit.SMOOTHER and n in by_kf:
             nav.append(by_kf[n][0])
             bias.append(by_kf[n][1])
             continue
@@ -85,9 +81,10 @@ def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t:
     if tracks is None or not tracks.num_obs:
         return graph, values, n_smart, 0
     cam = camera_for(problem, opts)
-    at_rest = rest_keyframes(tracks, frame_kf, len(kf_t), cam.fx, opts)
+    rest = problem.options.rest
+    at_rest = rest_keyframes(tracks, frame_kf, len(kf_t), cam.camera, rest)
     for n in np.nonzero(at_rest)[0]:
-        for f in rest_factors(int(n), bool(at_rest[n - 1]), opts):
+        for f in rest_factors(int(n), bool(at_rest[n - 1]), opts, rest.sigma_mps):
             graph.add(f)
     kf_of_obs = frame_kf[tracks.obs_frame]
     keep = kf_of_obs >= 0
@@ -129,18 +126,18 @@ def optimize_batch(problem: EstimationProblem
     (the initial values when LM failed), for the factor errors of
     :mod:`lbdu_gtsam.smoother.residuals`."""
     t_start = time.perf_counter()
-    opts = GraphOptions.from_options(problem.options)
+    opts = problem.options.smoother
     mode = resolve_imu_factor(opts, problem.model)
     seq, tracks = problem.seq, problem.tracks
     frames = tracks.frame_t_ns if tracks is not None else seq.cam_t_ns
-    t_end = min(int(seq.imu.t_ns[-1]), int(problem.options.get("end_ns", seq.imu.t_ns[-1])))
+    t_end = problem.stop_ns(int(seq.imu.t_ns[-1]))
     kf_t, frame_kf = keyframe_schedule(frames, problem.x0.t_ns, t_end, opts)
     nav, bias, extra = _initial_states(problem, opts, mode, kf_t)
     t_init = time.perf_counter() - t_start
 
     graph, values, n_smart, n_rest = build_graph(problem, opts, mode, kf_t, frame_kf, nav, bias)
     params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(int(problem.options.get("batch_iterations", 50)))
+    params.setMaxIterations(problem.options.batch.iterations)
     t_opt = time.perf_counter()
     lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     K = len(kf_t)

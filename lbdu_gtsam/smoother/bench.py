@@ -45,11 +45,14 @@ def _sequence(args: argparse.Namespace) -> Path:
 
 def measure(seq: "Sequence", model_dir: Path | None) -> dict:
     """Smoother seconds, real-time factor and APE per IMU-factor variant."""
+    from lbdu_gtsam.choices import ImuFactor
     from lbdu_gtsam.estimator import EstimationProblem
     from lbdu_gtsam.eval.metrics import evaluate
     from lbdu_gtsam.imu_model import bind
     from lbdu_gtsam.initial_state import from_ground_truth
+    from lbdu_gtsam.options import EstimatorOptions
     from lbdu_gtsam.smoother.fixed_lag import run_smoother
+    from lbdu_gtsam.smoother.graph import GraphOptions
     from lbdu_gtsam.types import GroundTruth
     from lbdu_gtsam.vision.synth import simulate_tracks
 
@@ -63,7 +66,8 @@ def measure(seq: "Sequence", model_dir: Path | None) -> dict:
         model = bind(seq.imu, model_dir, bias=bias, noise=noise, noise_params=seq.noise)
         x0 = from_ground_truth(seq, model)
         t0, cpu0 = time.perf_counter(), time.process_time()
-        res = run_smoother(EstimationProblem(seq, model, tracks, x0, {"imu_factor": imu_factor}))
+        res = run_smoother(EstimationProblem(
+            seq, model, tracks, x0, EstimatorOptions(smoother=GraphOptions(imu_factor=ImuFactor(imu_factor)))))
         secs, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         span = res.span_s(x0.t_ns)
         traj = GroundTruth(res.t_ns, res.p_WB, res.q_WB_wxyz)

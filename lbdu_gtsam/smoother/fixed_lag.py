@@ -34,7 +34,6 @@ from gtsam.symbol_shorthand import B, V, X
 from lbdu_gtsam import so3
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
-from lbdu_gtsam.io.asl import require_calib
 from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, NormalizedCamera,
                                        implausible_state, keyframe_schedule, nav_from_state,
                                        prior_factors, resolve_imu_factor, rest_factors,
@@ -63,12 +62,13 @@ class FixedLagVio:
 
     def __init__(self, problem: EstimationProblem) -> None:
         self.problem = problem
-        self.opts = GraphOptions.from_options(problem.options)
+        self.opts = problem.options.smoother
+        self.rest = problem.options.rest
         self.mode = resolve_imu_factor(self.opts, problem.model)
         seq, tracks = problem.seq, problem.tracks
         frames = tracks.frame_t_ns if tracks is not None else seq.cam_t_ns
-        # ``end_ns`` (shared runner option): stop there, e.g. for ``lbdu run --duration``.
-        t_end = min(int(seq.imu.t_ns[-1]), int(problem.options.get("end_ns", seq.imu.t_ns[-1])))
+        # ``problem.end_ns``: stop there, e.g. for ``lbdu run --duration``.
+        t_end = problem.stop_ns(int(seq.imu.t_ns[-1]))
         self.kf_t, self.frame_kf = keyframe_schedule(frames, problem.x0.t_ns, t_end, self.opts)
         self.kf_s = seconds(self.kf_t, seq.t0_ns)
         self.vision = None
@@ -79,7 +79,7 @@ class FixedLagVio:
             self.vision = SmartTracks(cam, self.opts)
             self.slices = tracks.frame_slices()
             self.kf_frame = {int(k): f for f, k in enumerate(self.frame_kf) if k >= 0}
-            self.at_rest = rest_keyframes(tracks, self.frame_kf, K, cam.fx, self.opts)
+            self.at_rest = rest_keyframes(tracks, self.frame_kf, K, cam.camera, self.rest)
         self.pending_factors = gtsam.NonlinearFactorGraph()
         self.pending_values = gtsam.Values()
         self.nav: list[gtsam.NavState | None] = [None] * K      # filtered, as produced
@@ -150,7 +150,7 @@ class FixedLagVio:
         remove = self._vision(n, graph)
         if self.at_rest[n]:
             between = self.at_rest[n - 1] and n - 1 >= self.window_start
-            for f in rest_factors(n, between, self.opts):
+            for f in rest_factors(n, between, self.opts, self.rest.sigma_mps):
                 graph.add(f)
             self.diag["no_motion_factors"] += int(between and self.opts.zupt_between)
         graph.push_back(self.pending_factors)
@@ -279,14 +279,8 @@ class FixedLagVio:
 
 
 def camera_for(problem: EstimationProblem, opts: GraphOptions) -> NormalizedCamera:
-    """The vision factors' camera: ``T_BC`` and ``fx`` from the options (the runner
-    passes a track file's own extrinsics) or the sequence calibration."""
-    calib = problem.seq.calib
-    if calib is None and not {"T_BC", "fx"} <= problem.options.keys():
-        require_calib(problem.seq, "the smoother's vision factors")
-    T_BC = problem.options.get("T_BC", calib.T_BC if calib is not None else None)
-    fx = float(problem.options.get("fx", calib.intrinsics[0] if calib is not None else 1.0))
-    return NormalizedCamera(fx, T_BC, opts)
+    """The vision factors' camera (:meth:`EstimationProblem.camera`)."""
+    return NormalizedCamera(problem.camera("the smoother's vision factors"), opts)
 
 
 def marginal_variances(smoother: gtsam.IncrementalFixedLagSmoother, n: int,

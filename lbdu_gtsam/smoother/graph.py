@@ -18,8 +18,8 @@ Vision: one ``SmartProjectionPoseFactorCal3DS2`` per track segment
 outlier threshold (stated in px) are divided by the camera's fx.
 
 Rest (:func:`rest_factors`): at a keyframe whose camera frame is at rest by the
-MSCKF's test and settings (:class:`lbdu_gtsam.vision.motion.RestOptions`, options
-``zupt_*``) the features have no parallax, the smart factors are degenerate and the IMU alone
+MSCKF's test and settings (:class:`lbdu_gtsam.vision.motion.RestOptions`,
+``problem.options.rest``) the features have no parallax, the smart factors are degenerate and the IMU alone
 would drift (EuRoC V1_01 stands still for its first 4.7 s). There ``V(n)`` gets a
 zero prior and, when keyframe ``n-1`` is at rest too, ``X(n-1), X(n)`` an identity
 ``BetweenFactorPose3``: it also pins the gyro bias, which a zero velocity does not
@@ -28,12 +28,13 @@ observe.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+from lbdu_gtsam.choices import ImuFactor, SmartLinearization
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.factors.interval import DEFAULT_REROLL, ImuInterval
 from lbdu_gtsam.factors.learned_imu import learned_imu_factor
@@ -43,14 +44,13 @@ from lbdu_gtsam.factors.preintegration import (combined_params, from_gtsam_bias,
                                                to_gtsam_order)
 from lbdu_gtsam.imu_model import BoundImuModel, RandomWalkBias
 from lbdu_gtsam.vision.motion import RestOptions, rest_frames
+from lbdu_gtsam.vision.rig import EstimatorCamera
 from lbdu_gtsam.vision.tracks import FeatureTracks
-
-IMU_FACTORS = ("auto", "learned", "native", "combined")
 
 
 @dataclass
 class GraphOptions:
-    """Settings shared by the smoother and the batch (``problem.options`` keys).
+    """Settings shared by the smoother and the batch (``problem.options.smoother``).
 
     Window: keyframes at every ``keyframe_every``-th camera frame (4: 5 Hz at
     EuRoC's 20 Hz) and ``lag_s`` = 3 s. A track's smart factor holds only its
@@ -70,12 +70,11 @@ class GraphOptions:
     # the same accel sample): the first keyframe after the start and the closing one
     # keep at least this gap (a camera frame closer than that to the start is no keyframe).
     min_keyframe_gap_s: float = 0.025
-    imu_factor: str = "auto"
+    imu_factor: ImuFactor = ImuFactor.AUTO
     relinearize_threshold: float = 0.01
     extra_iterations: int = 0          # extra iSAM2 updates per keyframe
     reroll_gyro_radps: float = DEFAULT_REROLL[0]
     reroll_accel_mps2: float = DEFAULT_REROLL[1]
-    sigma_px: float = 1.0              # feature noise (the runner's --sigma-px)
     outlier_px: float = 10.0           # smart factor dynamic outlier rejection
     landmark_distance_m: float = 20.0
     min_track_obs: int = 3
@@ -83,21 +82,20 @@ class GraphOptions:
     # The default HESSIAN linearization is rank-deficient (a Schur complement) and
     # iSAM2's QR factorization cannot take it ("Indeterminant linear system" at
     # the first marginalization); the SVD form is a JacobianFactor of full rank.
-    smart_linearization: str = "JACOBIAN_SVD"
+    smart_linearization: SmartLinearization = SmartLinearization.JACOBIAN_SVD
     prior_rot_rad: float = 1e-3
     prior_pos_m: float = 1e-3
     prior_vel_mps: float = 0.05
     prior_gyro_bias_radps: float = 5e-3
     prior_accel_bias_mps2: float = 0.1
-    # Rest detection and the V(n) = 0 std (0.01 m/s): the MSCKF's ZUPT settings.
-    # Between two keyframes at rest, 1 mm / 1 mrad per keyframe interval (0.2 s)
+    # Rest detection and the V(n) = 0 std (0.01 m/s): the MSCKF's ZUPT settings
+    # (``problem.options.rest``). Between two keyframes at rest, 1 mm / 1 mrad per keyframe interval (0.2 s)
     # is the no-motion pose change allowed: the displacement a 0.01 m/s velocity
     # error gives over 0.2 s, and a rotation ~10x what the gyro's white noise gives
     # there (so the IMU factor, not this one, sets the rotation and the factor pins
     # the gyro bias to the mean rate at rest). Both stay well below what the detector
     # can miss (2 px over 5 frames at fx = 458: ~4 mrad, or ~5 cm/s at 3 m depth);
     # so a start of motion called rest costs at most that much.
-    rest: RestOptions = field(default_factory=RestOptions)
     zupt_between: bool = True
     zupt_rot_rad: float = 1e-3
     zupt_pos_m: float = 1e-3
@@ -108,22 +106,12 @@ class GraphOptions:
     max_gyro_bias_radps: float = 1.0
     max_accel_bias_mps2: float = 5.0
 
-    @classmethod
-    def from_options(cls, options: dict) -> "GraphOptions":
-        known = {k: v for k, v in options.items() if k in cls.__dataclass_fields__
-                 and k != "rest"}
-        opts = cls(rest=RestOptions.from_options(options), **known)
-        if opts.imu_factor not in IMU_FACTORS:
-            raise DataError("options", f"imu_factor must be one of {IMU_FACTORS}, "
-                            f"got {opts.imu_factor!r}", field="imu_factor")
-        return opts
 
-
-def resolve_imu_factor(opts: GraphOptions, model: BoundImuModel) -> str:
+def resolve_imu_factor(opts: GraphOptions, model: BoundImuModel) -> ImuFactor:
     random_walk = isinstance(model.bias, RandomWalkBias)
-    if opts.imu_factor == "auto":
-        return "native" if random_walk else "learned"
-    if opts.imu_factor in ("native", "combined") and not random_walk:
+    if opts.imu_factor == ImuFactor.AUTO:
+        return ImuFactor.NATIVE if random_walk else ImuFactor.LEARNED
+    if opts.imu_factor in (ImuFactor.NATIVE, ImuFactor.COMBINED) and not random_walk:
         raise DataError("options", f"imu_factor={opts.imu_factor!r} assumes a random-walk bias; "
                         "this model has bias dynamics (use 'learned' or 'auto')",
                         field="imu_factor")
@@ -240,24 +228,25 @@ def prior_factors(n: int, nav: gtsam.NavState, b: gtsam.imuBias.ConstantBias,
             gtsam.PriorFactorConstantBias(B(n), b, bias)]
 
 
-def rest_keyframes(tracks: FeatureTracks | None, frame_kf: np.ndarray, K: int, fx: float,
-                   opts: GraphOptions) -> np.ndarray:
+def rest_keyframes(tracks: FeatureTracks | None, frame_kf: np.ndarray, K: int,
+                   cam: EstimatorCamera, rest_opts: RestOptions) -> np.ndarray:
     """(K,) bool: keyframe at rest (its camera frame passes the rest test against the
     frame ``rest.frames`` before it); IMU-only keyframes never are."""
     rest = np.zeros(K, dtype=bool)
-    if tracks is None or not tracks.num_obs or not opts.rest.enabled:
+    if tracks is None or not tracks.num_obs or not rest_opts.enabled:
         return rest
-    at_rest = rest_frames(tracks, fx, sigma_px=opts.sigma_px, rest=opts.rest)
+    at_rest = rest_frames(tracks, cam.fx, sigma_px=cam.sigma_px, rest=rest_opts)
     f = np.nonzero(frame_kf >= 0)[0]
     rest[frame_kf[f]] = at_rest[f]
     return rest
 
 
-def rest_factors(n: int, previous_at_rest: bool, opts: GraphOptions) -> list:
-    """Keyframe ``n`` at rest: ``V(n) = 0`` and, with ``previous_at_rest`` (keyframe
-    ``n-1`` at rest and in the graph), no motion from ``X(n-1)`` to ``X(n)``."""
+def rest_factors(n: int, previous_at_rest: bool, opts: GraphOptions, sigma_mps: float) -> list:
+    """Keyframe ``n`` at rest: ``V(n) = 0`` (std ``sigma_mps``, ``RestOptions.sigma_mps``)
+    and, with ``previous_at_rest`` (keyframe ``n-1`` at rest and in the graph), no
+    motion from ``X(n-1)`` to ``X(n)``."""
     out = [gtsam.PriorFactorVector(V(n), np.zeros(3),
-                                   gtsam.noiseModel.Isotropic.Sigma(3, opts.rest.sigma_mps))]
+                                   gtsam.noiseModel.Isotropic.Sigma(3, sigma_mps))]
     if previous_at_rest and opts.zupt_between:
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, opts.zupt_rot_rad),
                                                        np.full(3, opts.zupt_pos_m)])
@@ -266,17 +255,18 @@ def rest_factors(n: int, previous_at_rest: bool, opts: GraphOptions) -> list:
 
 
 class NormalizedCamera:
-    """Smart factors on normalized coordinates for one camera (``T_BC``: the camera's
-    pose in the body frame, ``p_B = T_BC p_C``; ``fx`` px, to state pixel thresholds)."""
+    """Smart factors on normalized coordinates for one camera (``cam.T_BC``: the camera's
+    pose in the body frame, ``p_B = T_BC p_C``; ``cam.fx`` px, to state pixel thresholds)."""
 
-    def __init__(self, fx: float, T_BC: np.ndarray, opts: GraphOptions) -> None:
-        self.fx = fx
+    def __init__(self, cam: EstimatorCamera, opts: GraphOptions) -> None:
+        self.camera = cam
+        fx = self.fx = cam.fx
         self.K = gtsam.Cal3DS2(1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        self.noise = gtsam.noiseModel.Isotropic.Sigma(2, opts.sigma_px / fx)
-        self.body_P_sensor = gtsam.Pose3(np.asarray(T_BC, dtype=float))
+        self.noise = gtsam.noiseModel.Isotropic.Sigma(2, cam.sigma_px / fx)
+        self.body_P_sensor = gtsam.Pose3(np.asarray(cam.T_BC, dtype=float))
         self.params = gtsam.SmartProjectionParams()
         self.params.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
-        self.params.setLinearizationMode(getattr(gtsam.LinearizationMode, opts.smart_linearization))
+        self.params.setLinearizationMode(getattr(gtsam.LinearizationMode, opts.smart_linearization.value))
         # Kimera's rank tolerance of 1 px, in the normalized units of this K.
         self.params.setRankTolerance(1.0 / fx)
         self.params.setLandmarkDistanceThreshold(opts.landmark_distance_m)

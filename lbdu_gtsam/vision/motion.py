@@ -16,14 +16,11 @@ stated in pixels through ``fx`` (so radtan and equidistant cameras share one tes
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
 from lbdu_gtsam.vision.tracks import FeatureTracks
-
-OPTION_PREFIX = "zupt_"   # RestOptions' fields as ``problem.options`` keys
 
 
 @dataclass(frozen=True)
@@ -33,19 +30,13 @@ class RestOptions:
     ``frames``: frames between the two compared; ``disparity_px``: floor of the
     threshold in px (0: rest detection off); ``min_tracks``: tracks seen in both
     frames needed to call rest; ``sigma_mps``: std (m/s) of the ``v = 0`` constraint.
-    In ``problem.options`` each is ``zupt_<field>`` (``{"zupt_frames": 12}``).
+    ``problem.options.rest`` (:class:`~lbdu_gtsam.options.EstimatorOptions`).
     """
 
     frames: int = 5
     disparity_px: float = 0.5
     min_tracks: int = 10
     sigma_mps: float = 0.01
-
-    @classmethod
-    def from_options(cls, options: Mapping) -> "RestOptions":
-        """The ``zupt_<field>`` keys of ``options``; other keys are the estimator's."""
-        return cls(**{f.name: options[OPTION_PREFIX + f.name] for f in fields(cls)
-                      if OPTION_PREFIX + f.name in options})
 
     @property
     def enabled(self) -> bool:

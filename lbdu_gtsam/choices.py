@@ -1,0 +1,99 @@
+"""Every string choice of the estimators and the CLI, as str-valued Enums.
+
+A member equals its value (``BiasMode.RAW == "raw"``) and prints as it, so JSON,
+YAML and argparse keep reading the plain words. :meth:`Choice.parse` turns a word
+into a member or raises a :class:`~lbdu_gtsam.errors.DataError` listing the valid
+ones. A new choice (e.g. an IMU integration scheme) is one more class here.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+from lbdu_gtsam.errors import DataError
+
+
+class Choice(str, Enum):
+    """Base of the choices: a word from a fixed list."""
+
+    def __str__(self) -> str:
+        return self.value
+
+    def __format__(self, spec: str) -> str:
+        return format(self.value, spec)
+
+    @classmethod
+    def values(cls) -> list[str]:
+        return [m.value for m in cls]
+
+    @classmethod
+    def parse(cls, value: object, where: str = "options", field: str | None = None):
+        """The member named by ``value`` (a member or its word)."""
+        try:
+            return cls(value)
+        except ValueError:
+            raise DataError(where, f"expected one of {', '.join(cls.values())}, got {value!r}",
+                            field=field) from None
+
+
+class EstimatorName(Choice):
+    MSCKF = "msckf"
+    SMOOTHER = "smoother"
+    BATCH = "batch"
+
+
+class BiasMode(Choice):
+    """'raw': random-walk bias (f = 0); 'learned': the learned bias ODE."""
+    RAW = "raw"
+    LEARNED = "learned"
+
+
+class NoiseMode(Choice):
+    """'fixed': datasheet noise densities; 'learned': the learned uncertainty model."""
+    FIXED = "fixed"
+    LEARNED = "learned"
+
+
+class InitMode(Choice):
+    """Initial state from the ground truth or from a static alignment."""
+    GT = "gt"
+    STATIC = "static"
+
+
+class Distortion(Choice):
+    """The ``--distortion`` pixel-shift ramps (:mod:`lbdu_gtsam.vision.protocols`)."""
+    PAPER = "paper"
+
+
+class OdeInput(Choice):
+    """What the learned bias is subtracted from (:mod:`lbdu_gtsam.models`)."""
+    RAW = "raw"
+    LINEAR = "linear"
+
+
+class ImuFactor(Choice):
+    """The smoother's IMU factors (:mod:`lbdu_gtsam.smoother.graph`)."""
+    AUTO = "auto"
+    LEARNED = "learned"
+    NATIVE = "native"
+    COMBINED = "combined"
+
+
+class BatchInit(Choice):
+    """Initial values of the batch: the fixed-lag smoother's run or IMU dead reckoning."""
+    SMOOTHER = "smoother"
+    IMU = "imu"
+
+
+class SmartLinearization(Choice):
+    """``gtsam.LinearizationMode`` of the smart projection factors."""
+    HESSIAN = "HESSIAN"
+    IMPLICIT_SCHUR = "IMPLICIT_SCHUR"
+    JACOBIAN_Q = "JACOBIAN_Q"
+    JACOBIAN_SVD = "JACOBIAN_SVD"
+
+
+class Executor(Choice):
+    """Where ``lbdu experiment`` runs its cells: a local process pool or Ray."""
+    LOCAL = "local"
+    RAY = "ray"
