@@ -9,7 +9,8 @@ Outputs in the run folder: ``trajectory.tum`` (estimates at the camera stamps),
 ``metrics.json`` (APE/AOE/RPE/ROE against the ground truth, when there is one),
 ``cov_diag.npy`` ((M,15) error-state variances at the same stamps), ``bias.npy``
 ((M,6) estimated [b_g rad/s, b_a m/s^2] at the same stamps), ``timing.json``
-and ``run.json`` (the options, the sequence and what was chosen).
+``run.json`` (the resolved config, the sequence and what was chosen) and
+``config.yaml`` (the same config as a ``--config`` file: :mod:`lbdu_gtsam.config`).
 """
 
 from __future__ import annotations
@@ -151,7 +152,7 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
     if cfg.init == InitMode.GT:
         x0 = initial_state.from_ground_truth(seq, model, cfg.start_ns)
     elif cfg.start_ns is not None:
-        raise DataError("--init", f"a start stamp needs --init gt, got {cfg.init!r}")
+        raise DataError("--init", f"a start stamp needs --init gt, got '{cfg.init}'")
     else:
         x0 = initial_state.static(seq, model)
     if cfg.duration_s is not None:

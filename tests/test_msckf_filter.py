@@ -21,6 +21,7 @@ from lbdu_gtsam.sim import simulate
 from lbdu_gtsam.types import GRAVITY_MPS2, ImuSamples, Sequence
 from lbdu_gtsam.vision.protocols import apply_protocols
 from lbdu_gtsam.vision.synth import SynthConfig, simulate_tracks
+from lbdu_gtsam.vision.motion import RestOptions
 from lbdu_gtsam.vision.tracks import FeatureTracks
 
 
@@ -297,7 +298,7 @@ def test_zero_velocity_updates_hold_the_still_start():
             for name, opts in (("with", {}), ("without", {"rest": {"disparity_px": 0.0}}))}
     gt = seq.gt.interpolate(runs["with"].t_ns)
     still = np.linalg.norm(gt.v_WB, axis=1) < 1e-6
-    n_rest = still.sum() - MsckfOptions().rest.frames
+    n_rest = still.sum() - RestOptions().frames
     assert runs["without"].diagnostics["zero_velocity_updates"] == 0
     assert 0.8 * n_rest <= runs["with"].diagnostics["zero_velocity_updates"] <= n_rest + 5
     err = {k: np.linalg.norm(r.p_WB - gt.p_WB, axis=1)[still] for k, r in runs.items()}
