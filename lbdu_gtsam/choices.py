@@ -1,6 +1,6 @@
 """Every string choice of the estimators and the CLI, as str-valued Enums.
 
-A member equals its value (``BiasMode.RAW == "raw"``) and prints as it, so JSON,
+A member equals its value (``BiasMode.RAW == "raw"``) and prints (and reprs) as it, so JSON,
 YAML and argparse keep reading the plain words. :meth:`Choice.parse` turns a word
 into a member or raises a :class:`~lbdu_gtsam.errors.DataError` listing the valid
 ones. A new choice (e.g. an IMU integration scheme) is one more class here.
@@ -21,6 +21,10 @@ class Choice(str, Enum):
 
     def __format__(self, spec: str) -> str:
         return format(self.value, spec)
+
+    def __repr__(self) -> str:
+        # Messages quote choices with !r: they read 'raw', as the word the user typed.
+        return repr(self.value)
 
     @classmethod
     def values(cls) -> list[str]:
@@ -97,3 +101,24 @@ class Executor(Choice):
     """Where ``lbdu experiment`` runs its cells: a local process pool or Ray."""
     LOCAL = "local"
     RAY = "ray"
+
+
+class DistortionModel(Choice):
+    """Camera distortion models (:mod:`lbdu_gtsam.vision.camera`)."""
+    RADTAN = "radtan"
+    EQUIDISTANT = "equidistant"
+
+
+class ModelMode(Choice):
+    """How ``lbdu diagnose`` binds a model directory (:mod:`lbdu_gtsam.diagnose.bindings`)."""
+    RAW = "raw"
+    LINEAR = "linear"
+    LEARNED = "learned"
+
+
+class OpenLoopMode(Choice):
+    """The IMU corrections of ``lbdu integrate`` (:mod:`lbdu_gtsam.training.openloop`)."""
+    RAW = "raw"
+    RAW_STATIC = "raw-static"
+    LINEAR = "linear"
+    LEARNED = "learned"

@@ -169,7 +169,8 @@ def run_file_of(cfg) -> RunFile:
         vision = "tracks:" + str(Path(vision[len("tracks:"):]).resolve())
     model = Path(cfg.model).resolve() if cfg.model is not None else None
     return RunFile(data=Path(cfg.data).resolve(), estimator=str(cfg.estimator),
-                   imu=ImuSection(model, cfg.bias, cfg.noise), vision=VisionSection(vision, cfg.seed),
+                   imu=ImuSection(model, cfg.bias, cfg.noise),
+                   vision=VisionSection(vision, cfg.seed),
                    protocols=ProtocolsSection(cfg.outage, cfg.distortion),
                    init=InitSection(cfg.init, cfg.start_ns), duration_s=cfg.duration_s,
                    options=cfg.options)

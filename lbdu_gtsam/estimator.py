@@ -32,7 +32,7 @@ class InitialState:
     b: np.ndarray
 
 
-def _default_options() -> "EstimatorOptions":
+def default_options() -> "EstimatorOptions":
     # Imported here: the option structs live beside the estimators, which import this module.
     from lbdu_gtsam.options import EstimatorOptions
     return EstimatorOptions()
@@ -48,7 +48,7 @@ class EstimationProblem:
     model: BoundImuModel
     tracks: FeatureTracks | None
     x0: InitialState
-    options: "EstimatorOptions" = field(default_factory=_default_options)
+    options: "EstimatorOptions" = field(default_factory=default_options)
     end_ns: int | None = None
 
     def camera(self, needed_by: str) -> "EstimatorCamera":

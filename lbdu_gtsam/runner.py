@@ -21,15 +21,17 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from lbdu_gtsam.choices import BiasMode, Distortion, EstimatorName, InitMode, NoiseMode
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
-from lbdu_gtsam.options import EstimatorOptions
+from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, default_options
 from lbdu_gtsam.types import Sequence
+
+if TYPE_CHECKING:   # the option structs import gtsam: not at ``lbdu --help``
+    from lbdu_gtsam.options import EstimatorOptions
 
 # The registry (open to more entries); the built-in names are :class:`EstimatorName`.
 ESTIMATORS: dict[str, str] = {
@@ -56,7 +58,7 @@ class RunConfig:
     seed: int = 0
     init: InitMode = InitMode.GT
     duration_s: float | None = None
-    options: EstimatorOptions = field(default_factory=EstimatorOptions)
+    options: "EstimatorOptions" = field(default_factory=default_options)
     start_ns: int | None = None  # --init gt only: start at the first sample at or after this
 
     def __post_init__(self) -> None:
@@ -65,6 +67,7 @@ class RunConfig:
         self.init = InitMode.parse(self.init, "--init")
         if self.distortion is not None:
             self.distortion = Distortion.parse(self.distortion, "--distortion")
+        from lbdu_gtsam.options import EstimatorOptions
         if not isinstance(self.options, EstimatorOptions):
             raise TypeError(f"options must be EstimatorOptions, got {type(self.options)}")
 

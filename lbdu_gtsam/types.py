@@ -137,9 +137,10 @@ class CameraCalib:
     rate_hz: float | None = None
 
     def __post_init__(self) -> None:
-        if self.distortion_model not in ("radtan", "equidistant"):
-            raise ValueError(f"distortion_model must be 'radtan' or 'equidistant', "
-                             f"got {self.distortion_model!r}")
+        from lbdu_gtsam.choices import DistortionModel
+
+        object.__setattr__(self, "distortion_model", DistortionModel.parse(
+            self.distortion_model, "camera calibration", "distortion_model"))
 
     @property
     def K(self) -> np.ndarray:

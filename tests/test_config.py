@@ -93,7 +93,9 @@ def test_flags_given_override_the_config_and_the_rest_of_it_stays(sim_dir, tmp_p
 @pytest.mark.parametrize("cls", [c for c in vars(choices).values() if isinstance(c, type)
                                  and issubclass(c, choices.Choice) and c is not choices.Choice])
 def test_each_choice_rejects_a_bad_word_listing_the_valid_ones(cls):
-    assert all(cls.parse(v) is cls(v) and str(cls(v)) == v == f"{cls(v)}" for v in cls.values())
+    for v in cls.values():
+        assert cls.parse(v) is cls(v) == v and str(cls(v)) == f"{cls(v)}" == v
+        assert repr(cls(v)) == repr(v)   # messages quote choices as the user's word
     with pytest.raises(DataError, match=f"expected one of {', '.join(cls.values())}, got 'bogus'"):
         cls.parse("bogus", "somewhere")
 

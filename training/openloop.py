@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from lbdu_gtsam.choices import OpenLoopMode
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.imu_model import LearnedBiasDynamics, ode_measurements
 from lbdu_gtsam.training.data import STARTS_AT_REST, gt_at_imu, initial_bias
 from lbdu_gtsam.types import Sequence, seconds
-
-MODES = ("raw", "raw-static", "linear", "learned")
 
 
 def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.ndarray]:
@@ -33,6 +32,7 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
     import torch
 
     w, a = seq.imu.gyro_radps, seq.imu.accel_mps2
+    mode = OpenLoopMode.parse(mode, "--mode")
     if mode == "raw":
         return w, a
     if mode == "raw-static":
@@ -43,17 +43,15 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
         b0 = initial_bias(seq.imu, seq.dataset)
         return w - b0[:3], a - b0[3:]
     if model is None:
-        raise DataError(seq.path, f"mode {mode!r} needs --model")
+        raise DataError(seq.path, f"mode '{mode}' needs --model")
     if mode == "linear":
         with torch.no_grad():
             u = torch.as_tensor(np.c_[w, a], dtype=model.cfg.torch_dtype)
             c = model.linear(u).double().numpy()
         return c[:, :3], c[:, 3:]
-    if mode == "learned":
-        m = ode_measurements(model, seq.imu)
-        b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(m, seq.dataset))
-        return m.gyro_radps - b[:, :3], m.accel_mps2 - b[:, 3:]
-    raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    m = ode_measurements(model, seq.imu)   # learned
+    b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(m, seq.dataset))
+    return m.gyro_radps - b[:, :3], m.accel_mps2 - b[:, 3:]
 
 
 def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False) -> dict:

@@ -44,7 +44,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bias", choices=BiasMode.values(),
                    help="random-walk bias or the learned bias ODE (default raw)")
     p.add_argument("--noise", choices=NoiseMode.values(),
-                   help="datasheet noise densities or the learned uncertainty model (default fixed)")
+                   help="datasheet noise densities (default fixed) or the learned uncertainty "
+                   "model")
     p.add_argument("--vision",
                    help="simulate (default) | tracks:FILE (saved tracks or EqVIO csv) | klt | none")
     p.add_argument("--outage", metavar="S:D", help="drop all features from S s for D s")

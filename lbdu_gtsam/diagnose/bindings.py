@@ -30,12 +30,11 @@ from typing import Iterable
 import numpy as np
 import torch
 
+from lbdu_gtsam.choices import ModelMode
 from lbdu_gtsam.diagnose.residuals import InputModel, RawInputs
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.imu_model import BoundImuModel, bind, fixed_noise_psd
 from lbdu_gtsam.types import Sequence
-
-MODES = ("raw", "linear", "learned")
 
 
 class ModelInputs:
@@ -74,13 +73,11 @@ class ModelBinding:
 
     def __init__(self, model_dir: str | Path | None, mode: str = "learned",
                  sequences: Iterable[Sequence] = ()) -> None:
-        if mode not in MODES:
-            raise DataError("--mode", f"expected one of {', '.join(MODES)}, got {mode!r}")
-        self.mode = mode
+        self.mode = mode = ModelMode.parse(mode, "--mode")
         self.model = None
         if mode != "raw":
             if model_dir is None:
-                raise DataError("--mode", f"mode {mode!r} needs --model (a model directory)")
+                raise DataError("--mode", f"mode '{mode}' needs --model (a model directory)")
             from lbdu_gtsam.model_dir import load_model
             self.model = load_model(model_dir)
             # Only the inputs are differentiated; the weights are constants here.

@@ -218,7 +218,7 @@ def fix_before_after(seq: Sequence, calib: ImuCalibration, vo: VisionOptions,
 @dataclass(frozen=True)
 class Estimators:
     """The estimator runs of ``lbdu diagnose --vision``: ``vision`` on the IMU model of
-    ``model_dir`` under ``mode`` (a :data:`~lbdu_gtsam.diagnose.bindings.MODES` entry)."""
+    ``model_dir`` under ``mode`` (a :class:`~lbdu_gtsam.choices.ModelMode`)."""
 
     vision: VisionOptions
     model_dir: str | Path | None = None

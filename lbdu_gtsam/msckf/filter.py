@@ -41,8 +41,8 @@ class MsckfOptions:
     one update, longest tracks first (as OpenVINS' ``max_msckf_in_update``);
     ``init_sigma`` initial std of ``[theta rad, v m/s, p m, b_g rad/s, b_a m/s^2]``; ``imu_gap_factor``: an IMU interval longer than this times the
     median is reported as a gap (it is still integrated). Zero-velocity update:
-    when the camera is at rest by ``problem.options.rest`` (:class:`~lbdu_gtsam.vision.motion.RestOptions`,
-    shared with the smoother), ``v = 0`` is applied with std
+    when the camera is at rest by ``problem.options.rest``
+    (:class:`~lbdu_gtsam.vision.motion.RestOptions`, shared with the smoother), ``v = 0`` is applied with std
     ``rest.sigma_mps``; at rest the features have no parallax, so without it the
     filter would drift on the IMU alone (EuRoC starts with seconds standing still). ``store_cov`` keeps the
     full 15x15 IMU covariance per output in ``diagnostics['P_imu']`` (for NEES).

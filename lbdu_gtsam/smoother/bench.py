@@ -66,8 +66,8 @@ def measure(seq: "Sequence", model_dir: Path | None) -> dict:
         model = bind(seq.imu, model_dir, bias=bias, noise=noise, noise_params=seq.noise)
         x0 = from_ground_truth(seq, model)
         t0, cpu0 = time.perf_counter(), time.process_time()
-        res = run_smoother(EstimationProblem(
-            seq, model, tracks, x0, EstimatorOptions(smoother=GraphOptions(imu_factor=ImuFactor(imu_factor)))))
+        options = EstimatorOptions(smoother=GraphOptions(imu_factor=ImuFactor(imu_factor)))
+        res = run_smoother(EstimationProblem(seq, model, tracks, x0, options))
         secs, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         span = res.span_s(x0.t_ns)
         traj = GroundTruth(res.t_ns, res.p_WB, res.q_WB_wxyz)

@@ -17,13 +17,13 @@ Vision: one ``SmartProjectionPoseFactorCal3DS2`` per track segment
 (EuRoC) and equidistant (TUM-VI) cameras share one path; the pixel noise and the
 outlier threshold (stated in px) are divided by the camera's fx.
 
-Rest (:func:`rest_factors`): at a keyframe whose camera frame is at rest by the
-MSCKF's test and settings (:class:`lbdu_gtsam.vision.motion.RestOptions`,
-``problem.options.rest``) the features have no parallax, the smart factors are degenerate and the IMU alone
-would drift (EuRoC V1_01 stands still for its first 4.7 s). There ``V(n)`` gets a
-zero prior and, when keyframe ``n-1`` is at rest too, ``X(n-1), X(n)`` an identity
-``BetweenFactorPose3``: it also pins the gyro bias, which a zero velocity does not
-observe.
+Rest (:func:`rest_factors`): at a keyframe whose camera frame is at rest by the MSCKF's
+test and settings (:class:`lbdu_gtsam.vision.motion.RestOptions`,
+``problem.options.rest``) the features have no parallax, the smart factors are
+degenerate and the IMU alone would drift (EuRoC V1_01 stands still for its first 4.7 s).
+There ``V(n)`` gets a zero prior and, when keyframe ``n-1`` is at rest too, ``X(n-1),
+X(n)`` an identity ``BetweenFactorPose3``: it also pins the gyro bias, which a zero
+velocity does not observe.
 """
 
 from __future__ import annotations
@@ -89,13 +89,13 @@ class GraphOptions:
     prior_gyro_bias_radps: float = 5e-3
     prior_accel_bias_mps2: float = 0.1
     # Rest detection and the V(n) = 0 std (0.01 m/s): the MSCKF's ZUPT settings
-    # (``problem.options.rest``). Between two keyframes at rest, 1 mm / 1 mrad per keyframe interval (0.2 s)
-    # is the no-motion pose change allowed: the displacement a 0.01 m/s velocity
-    # error gives over 0.2 s, and a rotation ~10x what the gyro's white noise gives
-    # there (so the IMU factor, not this one, sets the rotation and the factor pins
-    # the gyro bias to the mean rate at rest). Both stay well below what the detector
-    # can miss (2 px over 5 frames at fx = 458: ~4 mrad, or ~5 cm/s at 3 m depth);
-    # so a start of motion called rest costs at most that much.
+    # (``problem.options.rest``). Between two keyframes at rest, 1 mm / 1 mrad per
+    # keyframe interval (0.2 s) is the no-motion pose change allowed: the displacement a
+    # 0.01 m/s velocity error gives over 0.2 s, and a rotation ~10x what the gyro's
+    # white noise gives there (so the IMU factor, not this one, sets the rotation and
+    # the factor pins the gyro bias to the mean rate at rest). Both stay well below what
+    # the detector can miss (2 px over 5 frames at fx = 458: ~4 mrad, or ~5 cm/s at 3 m
+    # depth); so a start of motion called rest costs at most that much.
     zupt_between: bool = True
     zupt_rot_rad: float = 1e-3
     zupt_pos_m: float = 1e-3
