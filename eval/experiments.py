@@ -18,6 +18,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval import report
@@ -25,6 +26,9 @@ from lbdu_gtsam.eval.cells import run_cell, run_openloop_cell
 from lbdu_gtsam.eval.executor import CellFn, SweepResult, run_cells
 from lbdu_gtsam.eval.grid import Cell, dumps, expand
 from lbdu_gtsam.eval.labels import LEARNED_LEARNED, RAW_FIXED, short_name
+
+if TYPE_CHECKING:
+    from lbdu_gtsam.options import EstimatorOptions
 
 ABLATION_MODES = (RAW_FIXED, ("learned", "fixed"), ("raw", "learned"), LEARNED_LEARNED)
 OPENLOOP_MODES = ("raw", "raw-static", "linear", "learned")
@@ -217,13 +221,17 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
                    sequences: list[str] | None = None, duration_s: float | None = None,
                    outage_start_s: float = OUTAGE_START_S, executor: str = "local",
                    workers: int | None = None, ray_address: str | None = None,
-                   options: dict | None = None, argv: list[str] | None = None) -> SweepResult:
+                   options: EstimatorOptions | None = None,
+                   argv: list[str] | None = None) -> SweepResult:
     """Run (or resume) experiment ``name`` into ``out``; returns the sweep result.
 
     A rerun into the same ``out`` skips finished cells; it must use the same settings
     (data, models, sequences, estimators, duration, options) or it is refused, since
     cached cells would otherwise mix with new ones. More repeats are allowed.
+    ``options``: the estimators' settings; config.json records those that differ
+    from the defaults.
     """
+    from lbdu_gtsam.options import EstimatorOptions, overrides
     from lbdu_gtsam.runner import ESTIMATORS
 
     exp = get_experiment(name)
@@ -247,9 +255,10 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
                             f"directory for {', '.join(lacking)} (--model DIR or --model "
                             "DATASET=DIR)")
     cells = plan(exp, seqs, estimators, repeats, outage_start_s)
+    changed = overrides(options or EstimatorOptions())
     settings = {"experiment": name, "data": str(Path(data).resolve()), "models": models,
                 "sequences": seqs, "estimators": estimators, "duration_s": duration_s,
-                "outage_start_s": outage_start_s, "options": options or {}}
+                "outage_start_s": outage_start_s, "options": changed}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_resume(out, settings)
@@ -261,7 +270,7 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
               "cells": [c.key for c in cells]}
     (out / "config.json").write_text(dumps(config) + "\n")
     ctx = {"sequences": seqs, "models": models, "duration_s": duration_s,
-           "options": options or {}}
+           "options": changed}
     res = run_cells(exp.cell, cells, out, ctx, executor=executor, workers=workers,
                     ray_address=ray_address)
     write_metrics(out, cells, res)
