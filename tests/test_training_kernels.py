@@ -85,10 +85,15 @@ def test_whole_sequence_reroll_equals_the_estimators_numpy_path():
     q = TrainSeq("s", imu.t_ns, u, imu_inputs(imu), np.diff(imu.t_ns) * 1e-9,
                  np.zeros((len(u), 3, 3)), np.zeros((len(u), 3)), np.zeros((len(u), 3)), "tumvi", True)
     m.cfg.ode_input = "raw"
-    (torch_traj,) = trainer.rolled_bias(m, [q])
+    (exact,) = trainer.rolled_bias(m, [q], kernels=RolloutKernels())
     numpy_traj = LearnedBiasDynamics(m, imu).trajectory(np.zeros(6))
     assert np.abs(numpy_traj[-1]).max() > 1e-3
-    np.testing.assert_allclose(torch_traj, numpy_traj, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(exact, numpy_traj, rtol=0, atol=1e-14)
+    (fast,) = trainer.rolled_bias(m, [q])  # float32 networks: their round-off only
+    assert np.abs(fast - numpy_traj).max() < 1e-6 * np.abs(numpy_traj).max()
+    # one half re-rolled, the other copied from a previous re-roll
+    (acc_only,) = trainer.rolled_bias(m, [q], (BiasHalf.ACCEL,), [np.zeros_like(fast)])
+    assert np.array_equal(acc_only[:, 3:], fast[:, 3:]) and not acc_only[:, :3].any()
 
 
 def test_prefix_products_and_scanned_preintegration_equal_the_recursion():

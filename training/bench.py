@@ -95,17 +95,29 @@ def _reference_rolled_bias(model, seqs: list) -> list[np.ndarray]:
         initial_bias(ode_measurements(model, q.imu), q.dataset)) for q in seqs]
 
 
-def _epoch_start(model, seqs: list, stage: str, ch, reference: bool):
-    """What an epoch computes before its steps: the re-rolled start biases and (default
-    kernels) the frozen halves of every chunk; the reference rolled them in each step."""
+def _epoch_start(model, seqs: list, stage: str, ch, reference: bool, preset):
+    """What an epoch in the middle of a stage computes before its steps, and its CPU
+    and wall seconds: the re-rolled start biases (the reference: the numpy loop, both
+    halves; the default: the trained half, the other one rolled at the stage's start)
+    and, default kernels, the frozen halves of every chunk (the reference rolled them
+    in each step). Stage 3 rolls once per stage: its cost is divided by its epochs."""
     import torch
 
     from lbdu_gtsam.training import trainer
 
-    traj = (_reference_rolled_bias if reference else trainer.rolled_bias)(model, seqs)
+    w0, c0 = time.perf_counter(), time.process_time()
+    if reference:
+        traj = _reference_rolled_bias(model, seqs)
+    else:
+        traj = trainer.rolled_bias(model, seqs)
+        if stage != "noise":
+            w0, c0 = time.perf_counter(), time.process_time()  # the stage start is not per epoch
+            traj = trainer.rolled_bias(model, seqs, (trainer.TRAINED_HALF[stage],), traj)
     b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
                               dtype=model.cfg.torch_dtype)
-    return b_start, None if reference else trainer.frozen_bias(model, stage, ch.s, ch.dt, b_start)
+    b_frozen = None if reference else trainer.frozen_bias(model, stage, ch.s, ch.dt, b_start)
+    per = 1 / trainer.stage_shape(stage, preset)[3] if stage == "noise" else 1.0
+    return b_start, b_frozen, (time.perf_counter() - w0) * per, (time.process_time() - c0) * per
 
 
 def time_stage(model, seqs: list, stage: str, preset, kernels, steps: int
@@ -121,11 +133,10 @@ def time_stage(model, seqs: list, stage: str, preset, kernels, steps: int
     dtype = model.cfg.torch_dtype
     n, L, per, _ = trainer.stage_shape(stage, preset)
     ch = trainer.make_chunks(seqs, L, n, dtype)
-    w0, c0 = time.perf_counter(), time.process_time()
-    b_start, b_frozen = _epoch_start(model, seqs, stage, ch, kernels == trainer.REFERENCE_KERNELS)
+    b_start, b_frozen, w_epoch, c_epoch = _epoch_start(
+        model, seqs, stage, ch, kernels == trainer.REFERENCE_KERNELS, preset)
     batches = torch.randperm(len(ch.seq), generator=torch.Generator().manual_seed(0)).split(per)
-    t_wall = (time.perf_counter() - w0) / len(batches) * steps
-    t_cpu = (time.process_time() - c0) / len(batches) * steps
+    t_wall, t_cpu = w_epoch / len(batches) * steps, c_epoch / len(batches) * steps
     seqs_u = [torch.as_tensor(q.u, dtype=dtype) for q in seqs]
     opts = trainer._optimizers(model, stage, preset)
     for i, idx in enumerate([batches[i % len(batches)] for i in range(steps + 1)]):

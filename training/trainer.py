@@ -156,20 +156,36 @@ def make_chunks(seqs: list[TrainSeq], L: int, n: int, dtype: torch.dtype) -> Chu
                   t(np.concatenate(parts["valid"]) if parts["valid"] else []))
 
 
-def rolled_bias(model: ImuModel, seqs: list[TrainSeq]) -> list[np.ndarray]:
-    """Bias (N, 6) at every sample of every sequence from its b0, by the torch rollout
-    (equal to the estimators' numpy Euler path to round-off:
-    ``tests/test_models.py``), no gradient."""
+# The whole-sequence re-roll gives the chunks' start biases; float32 networks there
+# differ from the estimators' float64 path by float32 round-off of the rates (1e-7
+# relative of the bias change) and run 3x faster than that numpy loop.
+REROLL_KERNELS = RolloutKernels(net_dtype="float32")
+TRAINED_HALF = {"gyro": BiasHalf.GYRO, "accel": BiasHalf.ACCEL}
+
+
+def rolled_bias(model: ImuModel, seqs: list[TrainSeq], halves: tuple[BiasHalf, ...] = tuple(BiasHalf),
+                previous: list[np.ndarray] | None = None,
+                kernels: RolloutKernels = REROLL_KERNELS) -> list[np.ndarray]:
+    """Bias (N, 6) at every sample of every sequence from its b0, no gradient.
+
+    Only ``halves`` are rolled; the others are copied from ``previous`` (a re-roll with
+    the same weights of those halves: a stage leaves the half it does not train as it
+    was) or, without one, held at b0."""
     out = []
-    for q in seqs:
-        T = model.cfg.torch_dtype
+    T = model.cfg.torch_dtype
+    for i, q in enumerate(seqs):
         b0 = initial_bias(ode_measurements(model, q.imu), q.dataset)
-        with torch.no_grad():
-            b, f = model.bias.rollout(torch.as_tensor(b0, dtype=T)[None],
-                                      torch.as_tensor(q.s[:-1], dtype=T)[None],
-                                      torch.as_tensor(q.dt, dtype=T)[None], RolloutKernels())
-            last = b[0, -1] + f[0, -1] * float(q.dt[-1])
-        out.append(torch.cat([b[0], last[None]]).double().numpy())
+        traj = previous[i].copy() if previous is not None else np.tile(b0, (len(q.u), 1))
+        zs = model.bias.normalize(torch.as_tensor(q.s[:-1], dtype=T)[None])
+        dt = torch.as_tensor(q.dt, dtype=T)[None]
+        for h in halves:
+            cols = slice(3 * h, 3 * h + 3)
+            with torch.no_grad():
+                b, f = model.bias.rollout_half(h, torch.as_tensor(b0[cols], dtype=T)[None], zs, dt,
+                                               kernels)
+            traj[:-1, cols] = b[0].double().numpy()
+            traj[-1, cols] = traj[-2, cols] + f[0, -1].double().numpy() * q.dt[-1]
+        out.append(traj)
     return out
 
 
@@ -369,12 +385,14 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
             # Before the ODE: with ode_input 'linear' it is trained on the calibrated
             # measurements. (A resumed stage has the fit in its checkpoint.)
             fit_linear(model, stage, ch, n)
-        b_start = None
+        traj = None
         for epoch in range(state["epoch"], epochs):
             if stop_after_epochs is not None and state["done"] >= stop_after_epochs:
                 return model
-            if b_start is None or stage != "noise":
-                traj = rolled_bias(model, seqs)
+            if traj is None or stage != "noise":
+                # all halves at the stage's start (its Linear fit moved b0), then the trained one
+                traj = (rolled_bias(model, seqs) if traj is None
+                        else rolled_bias(model, seqs, (TRAINED_HALF[stage],), traj))
                 b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
                                           dtype=dtype)
                 b_frozen = frozen_bias(model, stage, ch.s, ch.dt, b_start)
