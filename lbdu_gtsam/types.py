@@ -270,6 +270,7 @@ class Sequence:
     calib: CameraCalib | None = None
     dataset: str = "unknown"  # 'euroc', 'tumvi', 'sim', 'bag', ...
     notes: list[str] = field(default_factory=list)
+    imu_sensor: str | None = None  # the IMU's name: its yaml's comment, Kalibr rostopic, bag topic
 
     @property
     def t0_ns(self) -> int:

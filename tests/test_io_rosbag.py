@@ -224,6 +224,8 @@ def test_camera_calibration_from_bag(tmp_path: Path) -> None:
 @pytest.mark.parametrize("kw, match", [
     ({"gyro_x": float("nan")}, r"field '/imu0': message 2: NaN or inf in angular_velocity"),
     ({"gyro_x": float("inf")}, r"field '/imu0': message 2: NaN or inf"),
+    ({"gyro_x": 1e5}, r"field '/imu0': message 2: w_x is 100000.0 rad/s, beyond the default "
+     r"range \+-69.8132 rad/s"),
     ({"model": "rational_polynomial", "d": (0.1,) * 8},
      r"field '/cam0/camera_info.distortion_model': distortion model 'rational_polynomial' "
      r"not supported"),

@@ -33,6 +33,7 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.io import calib as calib_io
 from lbdu_gtsam.io.csv_table import read_numeric_csv
+from lbdu_gtsam.io.imu_checks import DEFAULT_SPEC, ImuSpec, check_range, check_rate
 from lbdu_gtsam.io.tum import read_tum
 from lbdu_gtsam.types import (EUROC_NOISE, TUMVI_NOISE, CameraCalib, GroundTruth, ImuNoise,
                               ImuSamples, Sequence, check_increasing, median_rate_hz)
@@ -71,10 +72,22 @@ def is_sequence_dir(path: str | Path) -> bool:
     return (path / "mav0" / "imu0").is_dir() or (path.name == "mav0" and (path / "imu0").is_dir())
 
 
-def read_imu_csv(path: str | Path) -> ImuSamples:
-    """EuRoC ``imu0/data.csv``: 7 columns, stamps strictly increasing."""
+def read_imu_csv(path: str | Path, spec: ImuSpec = DEFAULT_SPEC) -> ImuSamples:
+    """EuRoC ``imu0/data.csv``: 7 columns, stamps strictly increasing, every sample
+    inside the ranges of ``spec`` (:mod:`lbdu_gtsam.io.imu_checks`)."""
     tab = read_numeric_csv(path, 7, expected=IMU_COLUMNS)
-    return ImuSamples(tab.t_ns, tab.values[:, 0:3].copy(), tab.values[:, 3:6].copy())
+    imu = ImuSamples(tab.t_ns, tab.values[:, 0:3].copy(), tab.values[:, 3:6].copy())
+    check_range(path, imu, spec, lines=tab.lines)
+    return imu
+
+
+def read_imu_spec(seq: Path, mav0: Path) -> ImuSpec:
+    """Rate, ranges and name of the IMU from ``imu0/sensor.yaml`` or the Kalibr imu chain."""
+    imu_yaml = mav0 / "imu0" / "sensor.yaml"
+    if imu_yaml.is_file():
+        return calib_io.read_imu_spec(imu_yaml)
+    kal = _kalibr_file(seq, "kalibr_imu_chain.yaml")
+    return calib_io.read_imu_spec(kal, "imu0") if kal is not None else DEFAULT_SPEC
 
 
 def read_cam_timestamps(path: str | Path) -> np.ndarray:
@@ -290,9 +303,11 @@ def load_sequence(path: str | Path, *, gt: str = "auto", dataset: str | None = N
     imu_file = mav0 / "imu0" / "data.csv"
     if not imu_file.is_file():
         raise DataError(imu_file, f"file not found (expected the IMU stream: {IMU_COLUMNS})")
-    imu = read_imu_csv(imu_file)
+    spec = read_imu_spec(seq_dir, mav0)
+    imu = read_imu_csv(imu_file, spec)
     if len(imu) < 2:
         raise DataError(imu_file, f"only {len(imu)} IMU sample(s); expected at least 2")
+    check_rate(imu_file, imu, spec)
 
     found = _find_gt(mav0, gt)
     gt_data = None
@@ -310,7 +325,8 @@ def load_sequence(path: str | Path, *, gt: str = "auto", dataset: str | None = N
     cam, yaml_noise = _load_calib(seq_dir, mav0, cam_rate, notes)
     noise = _choose_noise(ds, yaml_noise, notes)
     return Sequence(name=seq_dir.name, path=seq_dir, imu=imu, noise=noise, gt=gt_data,
-                    cam_t_ns=cam_t, image_paths=image_paths, calib=cam, dataset=ds, notes=notes)
+                    cam_t_ns=cam_t, image_paths=image_paths, calib=cam, dataset=ds, notes=notes,
+                    imu_sensor=spec.sensor)
 
 
 def require_calib(seq: Sequence, needed_by: str) -> CameraCalib:

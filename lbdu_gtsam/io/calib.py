@@ -21,6 +21,7 @@ import yaml
 from lbdu_gtsam import se3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.io.csv_table import read_text
+from lbdu_gtsam.io.imu_checks import DEFAULT_SPEC, ImuSpec
 from lbdu_gtsam.types import CameraCalib, ImuNoise
 
 _DISTORTION = {"radial-tangential": "radtan", "radtan": "radtan",
@@ -156,6 +157,39 @@ def read_kalibr_camchain(path: str | Path, cam: str = "cam0") -> CameraCalib:
         raise DataError(path, "missing (expected T_cam_imu, IMU to camera, or T_imu_cam)",
                         field=f"{cam}.T_cam_imu")
     return _camera(c, path, T_BC, "distortion_coeffs", None)
+
+
+def _positive(doc: dict, key: str, path: Path, field: str, what: str) -> float | None:
+    if doc.get(key) is None:
+        return None
+    v = float(_floats(doc[key], 1, path, field, what))
+    if v <= 0:
+        raise DataError(path, f"expected {what}, got {v}", field=field)
+    return v
+
+
+def read_imu_spec(path: str | Path, imu: str | None = None) -> ImuSpec:
+    """Rate, ranges and sensor name of an IMU yaml: ASL ``sensor.yaml`` (``imu=None``:
+    ``rate_hz``, ``comment``) or the ``imu`` block of a Kalibr chain (``update_rate``,
+    ``rostopic``). Ranges (optional in both): ``gyroscope_range`` rad/s,
+    ``accelerometer_range`` m/s^2; absent keys keep the defaults."""
+    path = Path(path)
+    doc = read_yaml(path)
+    pre = ""
+    if imu is not None:
+        doc, pre = _section(doc, imu, path), f"{imu}."
+    rate_key, name_key = ("update_rate", "rostopic") if imu is not None else ("rate_hz", "comment")
+    rate = _positive(doc, rate_key, path, pre + rate_key, "a positive rate in Hz")
+    gyro = _positive(doc, "gyroscope_range", path, pre + "gyroscope_range",
+                     "a positive gyro range in rad/s")
+    accel = _positive(doc, "accelerometer_range", path, pre + "accelerometer_range",
+                      "a positive accel range in m/s^2")
+    name = doc.get(name_key)
+    stated = [k for k, v in (("gyroscope_range", gyro), ("accelerometer_range", accel)) if v]
+    range_source = ("default" if not stated else path.name if len(stated) == 2
+                    else f"{path.name} ({stated[0]}; the other range default)")
+    return ImuSpec(gyro or DEFAULT_SPEC.gyro_range_radps, accel or DEFAULT_SPEC.accel_range_mps2,
+                   range_source, rate, str(name) if name is not None else None, path.name)
 
 
 def read_kalibr_imu(path: str | Path, imu: str = "imu0") -> ImuNoise:

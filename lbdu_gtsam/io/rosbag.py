@@ -41,6 +41,7 @@ import numpy as np
 
 from lbdu_gtsam import se3, so3
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.io.imu_checks import check_range, check_rate
 from lbdu_gtsam.types import (EUROC_NOISE, CameraCalib, GroundTruth, ImuNoise, ImuSamples, Sequence,
                               check_increasing)
 
@@ -158,7 +159,10 @@ def _read_imu(reader: Any, conn: Any, path: Path) -> tuple[ImuSamples, str]:
     if bad.any():
         raise DataError(path, f"message {int(np.argmax(bad))}: NaN or inf in angular_velocity or "
                         "linear_acceleration (expected finite numbers)", field=conn.topic)
-    return ImuSamples(t_ns, gyro, accel), frame
+    imu = ImuSamples(t_ns, gyro, accel)
+    check_range(path, imu, field=conn.topic, item="message")  # bags state no range or rate: the defaults
+    check_rate(path, imu, field=conn.topic)
+    return imu, frame
 
 
 def _check_stamps(t_ns: np.ndarray, path: Path, topic: str) -> None:
@@ -364,7 +368,8 @@ def load_bag(path: str | Path, *, imu_topic: str | None = None, image_topic: str
         notes.append("noise: bags carry no noise densities; using the EuRoC table (pass noise=)")
     name = path.stem if path.is_file() else path.name
     return Sequence(name=name, path=path, imu=imu, noise=noise, gt=gt, cam_t_ns=cam_t,
-                    image_paths=image_paths, calib=calib, dataset="bag", notes=notes)
+                    image_paths=image_paths, calib=calib, dataset="bag", notes=notes,
+                    imu_sensor=imu_conn.topic)
 
 
 # ---- writing -------------------------------------------------------------------------------

@@ -71,7 +71,7 @@ def simulate(out_dir: str | Path | None = None, preset: str = "euroc-like",
                    imu=ImuSamples(t_ns, gyro, accel), noise=spec.noise,
                    gt=_ground_truth(t_ns, motion, b_g, b_a),
                    cam_t_ns=t_ns[::CAM_EVERY], calib=spec.camera, dataset="sim",
-                   notes=[f"simulated: {settings}"])
+                   notes=[f"simulated: {settings}"], imu_sensor=spec.imu_comment)
     declared = None
     if declare_effects:
         declared = [{"name": n, "value": [float(x) for x in v], "units": EFFECTS[n].units}

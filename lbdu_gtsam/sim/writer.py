@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from lbdu_gtsam.io.imu_checks import check_range
 from lbdu_gtsam.types import CameraCalib, ImuNoise, Sequence
 
 IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
@@ -87,6 +88,8 @@ def write_asl(out_dir: str | Path, seq: Sequence, *, imu_comment: str, cam_comme
     ``{name, value, units}``) to ``effects.yaml``, which is not written when ``None``.
     """
     out = Path(out_dir)
+    # Nothing the reader would refuse is written (e.g. an effect planted a million times too big).
+    check_range(f"simulated IMU of {seq.name}", seq.imu)
     mav0 = out / "mav0"
     gt = seq.gt
     _write_table(mav0 / "imu0" / "data.csv", IMU_HEADER, seq.imu.t_ns,
