@@ -17,6 +17,31 @@ Alignment is Umeyama's closed form (PAMI 1991) over the associated positions, in
 SE(3) (default, as the paper), Sim(3) (also scale, for monocular estimates) or
 none. The result maps the estimate's world frame into the ground truth's:
 ``p' = s R p + t``, ``R_WB' = R R_WB``.
+
+Conditioning (:func:`align_poses`). Positions fix the rotation only as well as
+they spread: for residuals of per-axis std ``sigma`` the least-squares rotation has
+covariance ``sigma^2 (tr(S) I - S)^-1``, ``S`` the scatter matrix of the centered
+estimate positions times ``s^2`` (the Fisher information of point registration,
+``y = s R x + t``). Its worst axis is the path's main direction, with std
+``sigma / sqrt(l2 + l3)`` (``l1 >= l2 >= l3`` the eigenvalues of ``S``, i.e. the
+squared singular values of the centered, scaled positions). ``sigma^2`` is
+estimated from the fit's residuals, ``sum ||r||^2 / (3N - k)`` with ``k`` = 6 (se3) or 7 (sim3) fitted parameters, and inflated by
+``(1 + r1) / (1 - r1)``, ``r1`` the residuals' lag-1 correlation: a drifting
+estimate's errors are far from independent, and as an AR(1) process N of them
+weigh as ``N (1 - r1) / (1 + r1)`` independent ones (at the extreme, one). When that
+std exceeds :data:`MAX_ALIGN_ROT_STD_DEG` (or fewer than 3 poses, or all on one
+line) the rotation is arbitrary, and so would be the AOE: the estimate is aligned
+on its first pose instead (evo's ``--align_origin``: ``R = R_gt0 R_est0^T``, the
+first poses coincide, scale 1), for APE and AOE alike, and the result says why.
+
+Measured (std of the rotation; the AOE se3 gives -> after the first-pose fallback,
+and the estimator's AOE with no alignment at all, ``--init gt`` runs being in the
+ground truth's frame): the first 2 s of V1_01, standing, `lbdu run` MSCKF: 44 deg,
+118 -> 0.39 (0.39) deg; the same span with a planted 0.5 deg/s drift: 154 deg,
+34.8 -> 0.58 deg (planted 0.58); 3 poses over 10 s: 12.8 deg. 30 s MSCKF runs:
+TUM-VI room5 30.4 deg, 15.9 -> 0.89 (0.89) deg; room1 11 deg, 9.3 -> 1.3 (1.3);
+EuRoC V2_02 3.8 deg and V1_02 2.9 deg stay se3 (4.35 and 1.13 deg; 1.51 and 1.85
+unaligned); V2_02 smoother 1.4 deg; V1_01's two real ground truths 1.3 deg.
 """
 
 from __future__ import annotations
@@ -30,6 +55,9 @@ from lbdu_gtsam.types import GroundTruth
 
 ALIGNMENTS = ("se3", "sim3", "none")
 ASSOCIATIONS = ("nearest", "interp")
+# Largest 1-sigma uncertainty of the aligning rotation, deg, before it counts as arbitrary:
+# the size of the orientation errors an AOE is there to measure (a VIO's: 1-5 deg).
+MAX_ALIGN_ROT_STD_DEG = 5.0
 
 
 @dataclass(frozen=True)
@@ -40,6 +68,15 @@ class AlignmentResult:
     t: np.ndarray
     s: float
     method: str
+    # The 1-sigma uncertainty of R about its worst axis (module doc), deg; None: not fitted.
+    rot_std_deg: float | None = None
+    # Why the requested alignment was replaced by the first-pose one ('origin').
+    fallback: str | None = None
+
+    @property
+    def description(self) -> str:
+        """One line: ``se3``, or ``origin (ill-conditioned se3: ...)``."""
+        return self.method if self.fallback is None else f"{self.method} ({self.fallback})"
 
     def apply(self, p: np.ndarray, R_WB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Aligned positions (N,3) m and orientations (N,3,3) of an estimate."""
@@ -88,6 +125,68 @@ def align(p_est: np.ndarray, p_gt: np.ndarray, method: str = "se3") -> Alignment
     if method not in ALIGNMENTS:
         raise ValueError(f"alignment must be one of {ALIGNMENTS}, got {method!r}")
     return umeyama(p_est, p_gt, with_scale=method == "sim3")
+
+
+def _variance_inflation(res: np.ndarray) -> float:
+    """``N / N_eff`` of time-ordered residuals (N,3) as an AR(1) process: ``(1 + r1) / (1 - r1)``,
+    ``r1`` their lag-1 correlation (pooled over axes), at most ``N`` (all one error)."""
+    n = len(res)
+    den = float(np.sum(res * res))
+    if n < 3 or den <= 0.0:
+        return 1.0
+    r1 = float(np.clip(np.sum(res[1:] * res[:-1]) / den, 0.0, 1.0))
+    return float(min((1.0 + r1) / max(1.0 - r1, 1e-12), n))
+
+
+def rotation_std_deg(p_src: np.ndarray, p_dst: np.ndarray, al: AlignmentResult) -> float:
+    """1-sigma uncertainty, deg, of ``al.R`` about its worst axis (module doc).
+
+    ``p_src``, ``p_dst`` in time order: correlated residuals (drift) count as fewer
+    independent ones (:func:`_variance_inflation`).
+    """
+    n = len(p_dst)
+    res = p_dst - (al.s * p_src @ al.R.T + al.t)
+    k = 7 if al.method == "sim3" else 6
+    sigma2 = float(np.sum(res * res)) / max(3 * n - k, 1)
+    # The fit moves s * p_src: its spread is the lever that fixes the rotation.
+    lam = (al.s * np.linalg.svd(p_src - p_src.mean(0), compute_uv=False)) ** 2
+    perp = float(lam[1] + lam[2])
+    if perp <= 0.0:
+        return float("inf")
+    return float(np.degrees(np.sqrt(sigma2 * _variance_inflation(res) / perp)))
+
+
+def origin_alignment(p_est: np.ndarray, R_est: np.ndarray, p_gt: np.ndarray,
+                     R_gt: np.ndarray, why: str, rot_std_deg: float | None = None
+                     ) -> AlignmentResult:
+    """The rigid motion that puts the estimate's first pose on the ground truth's first;
+    ``why`` and ``rot_std_deg`` describe the fit it replaces."""
+    R = R_gt[0] @ R_est[0].T
+    return AlignmentResult(R, p_gt[0] - R @ p_est[0], 1.0, "origin", rot_std_deg, why)
+
+
+def align_poses(p_est: np.ndarray, R_est: np.ndarray, p_gt: np.ndarray, R_gt: np.ndarray,
+                method: str = "se3") -> AlignmentResult:
+    """:func:`align`, falling back to :func:`origin_alignment` when ill-conditioned.
+
+    Poses: positions (N,3) m, orientations ``R_WB`` (N,3,3), associated row by row.
+    """
+    if method == "none":
+        return align(p_est, p_gt, method)
+    try:
+        al = align(p_est, p_gt, method)
+    except DataError:
+        return origin_alignment(p_est, R_est, p_gt, R_gt, f"ill-conditioned {method}: "
+                                f"{len(p_est)} poses do not fix a rotation (fewer than 3, or "
+                                "all on one line)")
+    std = rotation_std_deg(p_est, p_gt, al)
+    if std <= MAX_ALIGN_ROT_STD_DEG:
+        return AlignmentResult(al.R, al.t, al.s, al.method, rot_std_deg=std)
+    lam = np.linalg.svd(p_gt - p_gt.mean(0), compute_uv=False) ** 2 / len(p_gt)
+    return origin_alignment(p_est, R_est, p_gt, R_gt, f"ill-conditioned {method}: the rotation "
+                            f"is fixed only to +-{std:.3g} deg > {MAX_ALIGN_ROT_STD_DEG:g} deg; "
+                            f"the {len(p_gt)} ground-truth positions lie within "
+                            f"{np.sqrt(lam[1] + lam[2]):.3g} m (RMS) of a line", std)
 
 
 def _subset(traj: GroundTruth, idx: np.ndarray) -> GroundTruth:

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lbdu_gtsam import so3
-from lbdu_gtsam.eval.align import AlignmentResult, align, associate
+from lbdu_gtsam.eval.align import AlignmentResult, align_poses, associate
 from lbdu_gtsam.types import GroundTruth
 
 
@@ -135,6 +135,34 @@ def relative_errors(p_est: np.ndarray, R_est: np.ndarray, p_gt: np.ndarray, R_gt
 
 
 @dataclass(frozen=True)
+class Coverage:
+    """How much of an estimate the ground truth scores: ``gt_covered_s`` of its
+    ``est_span_s`` s lie inside the ground-truth span; ``n_scored`` of ``n_estimates``
+    poses were associated."""
+
+    est_span_s: float
+    gt_covered_s: float
+    n_estimates: int
+    n_scored: int
+
+    @property
+    def scored_fraction(self) -> float:
+        return self.n_scored / self.n_estimates
+
+    def summary(self) -> str:
+        return (f"ground truth covers {self.gt_covered_s:.1f} s of the estimate's "
+                f"{self.est_span_s:.1f} s; {self.n_scored} of {self.n_estimates} estimates "
+                f"scored ({self.scored_fraction:.1%})")
+
+
+def coverage(est: GroundTruth, gt: GroundTruth, n_scored: int) -> Coverage:
+    """The :class:`Coverage` of ``est`` by ``gt`` when ``n_scored`` poses associated."""
+    lo, hi = max(est.t_ns[0], gt.t_ns[0]), min(est.t_ns[-1], gt.t_ns[-1])
+    return Coverage(float(est.t_ns[-1] - est.t_ns[0]) * 1e-9, max(float(hi - lo) * 1e-9, 0.0),
+                    len(est), n_scored)
+
+
+@dataclass(frozen=True)
 class Evaluation:
     """Everything :func:`evaluate` measured; :meth:`to_dict` gives the JSON form."""
 
@@ -144,6 +172,7 @@ class Evaluation:
     association: str
     path_length_m: float
     duration_s: float
+    coverage: Coverage
 
     @property
     def n_associated(self) -> int:
@@ -159,8 +188,12 @@ class Evaluation:
             "delta_m": self.relative.delta_m, "n_segments": self.relative.n,
             "n_associated": self.n_associated, "path_length_m": self.path_length_m,
             "duration_s": self.duration_s, "association": self.association,
-            "align": self.alignment.method, "align_scale": self.alignment.s,
+            "align": self.alignment.method, "alignment": self.alignment.description,
+            "align_rot_std_deg": self.alignment.rot_std_deg, "align_scale": self.alignment.s,
             "align_R": self.alignment.R.tolist(), "align_t_m": self.alignment.t.tolist(),
+            "est_span_s": self.coverage.est_span_s, "gt_covered_s": self.coverage.gt_covered_s,
+            "n_estimates": self.coverage.n_estimates,
+            "scored_fraction": self.coverage.scored_fraction,
         }
 
 
@@ -181,7 +214,7 @@ def aligned_pair(est: GroundTruth, gt: GroundTruth, *, align_method: str = "se3"
                  association: str = "nearest", max_diff_s: float = 0.01) -> AlignedPair:
     """Associate (see :func:`~lbdu_gtsam.eval.align.associate`), then align."""
     est_s, gt_s = associate(est, gt, method=association, max_diff_s=max_diff_s)
-    al = align(est_s.p_WB, gt_s.p_WB, align_method)
+    al = align_poses(est_s.p_WB, est_s.R_WB, gt_s.p_WB, gt_s.R_WB, align_method)
     p_est, R_est = al.apply(est_s.p_WB, est_s.R_WB)
     return AlignedPair(est_s.t_ns, al, p_est, R_est, gt_s.p_WB, gt_s.R_WB)
 
@@ -192,11 +225,13 @@ def evaluate(est: GroundTruth, gt: GroundTruth, *, align_method: str = "se3",
     """Associate, align, then APE / AOE / RPE / ROE of an estimate against ground truth.
 
     RPE / ROE use the aligned estimate: SE(3) alignment leaves them unchanged,
-    Sim(3) corrects the scale first.
+    Sim(3) corrects the scale first. An ill-conditioned alignment falls back to the
+    first pose (:func:`~lbdu_gtsam.eval.align.align_poses`), which ``alignment`` says.
     """
     a = aligned_pair(est, gt, align_method=align_method, association=association,
                      max_diff_s=max_diff_s)
     return Evaluation(
         a.alignment, absolute_errors(a.p_est, a.R_est, a.p_gt, a.R_gt),
         relative_errors(a.p_est, a.R_est, a.p_gt, a.R_gt, delta_m), association,
-        path_length(a.p_gt), float(a.t_ns[-1] - a.t_ns[0]) * 1e-9)
+        path_length(a.p_gt), float(a.t_ns[-1] - a.t_ns[0]) * 1e-9,
+        coverage(est, gt, len(a.t_ns)))

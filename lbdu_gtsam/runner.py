@@ -168,6 +168,7 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
 
 def evaluate(seq: Sequence, result: EstimatorResult) -> dict:
     """APE/AOE/RPE/ROE of the estimate against ``seq.gt`` (``lbdu_gtsam.eval.metrics``)."""
+    from lbdu_gtsam.eval.metrics import coverage
     from lbdu_gtsam.eval.metrics import evaluate as eval_metrics
     from lbdu_gtsam.types import GroundTruth
 
@@ -176,7 +177,10 @@ def evaluate(seq: Sequence, result: EstimatorResult) -> dict:
     est = GroundTruth(result.t_ns, result.p_WB, result.q_WB_wxyz)
     covered = seq.gt.covered(result.t_ns)
     if covered.sum() < 3:
-        return {"note": f"only {int(covered.sum())} estimates inside the ground truth"}
+        cov = coverage(est, seq.gt, int(covered.sum()))
+        return {"note": f"only {int(covered.sum())} estimates inside the ground truth",
+                "est_span_s": cov.est_span_s, "gt_covered_s": cov.gt_covered_s,
+                "scored_fraction": cov.scored_fraction}
     try:
         return eval_metrics(est, seq.gt).to_dict()
     except DataError as e:

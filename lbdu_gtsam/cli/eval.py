@@ -49,8 +49,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"ground truth  {args.gt}  ({len(gt)} poses)")
     print(f"associated    {ev.n_associated} poses ({args.assoc}), {ev.duration_s:.1f} s, "
           f"path {ev.path_length_m:.2f} m")
-    scale = f", scale {ev.alignment.s:.4f}" if ev.alignment.method == "sim3" else ""
-    print(f"alignment     {ev.alignment.method}{scale}")
+    print(f"coverage      {ev.coverage.summary()}")
+    al = ev.alignment
+    scale = f", scale {al.s:.4f}" if al.method == "sim3" else ""
+    std = f", rotation +-{al.rot_std_deg:.2g} deg" if al.fallback is None and al.rot_std_deg else ""
+    print(f"alignment     {al.description}{scale}{std}")
     print(f"APE  {a.ape_m:10.4f} m     (RMSE)")
     print(f"AOE  {a.aoe_deg:10.4f} deg   (RMSE)")
     if r.n:

@@ -73,4 +73,10 @@ def main(args: argparse.Namespace) -> int:
     if "rpe_m" in metrics and metrics["rpe_m"] is not None:
         line += f", RPE {metrics['rpe_m']:.3f} m, ROE {metrics['roe_deg']:.2f} deg"
     print(line)
+    if metrics.get("align") == "origin":
+        print(f"alignment: {metrics['alignment']}")
+    if metrics.get("scored_fraction", 1.0) < 1.0:
+        print(f"coverage: ground truth covers {metrics['gt_covered_s']:.1f} s of the estimate's "
+              f"{metrics['est_span_s']:.1f} s; {metrics['scored_fraction']:.1%} of the estimates "
+              "scored")
     return 0
