@@ -25,23 +25,24 @@ estimate positions times ``s^2`` (the Fisher information of point registration,
 ``y = s R x + t``). Its worst axis is the path's main direction, with std
 ``sigma / sqrt(l2 + l3)`` (``l1 >= l2 >= l3`` the eigenvalues of ``S``, i.e. the
 squared singular values of the centered, scaled positions). ``sigma^2`` is
-estimated from the fit's residuals, ``sum ||r||^2 / (3N - k)`` with ``k`` = 6 (se3) or 7 (sim3) fitted parameters, and inflated by
-``(1 + r1) / (1 - r1)``, ``r1`` the residuals' lag-1 correlation: a drifting
-estimate's errors are far from independent, and as an AR(1) process N of them
-weigh as ``N (1 - r1) / (1 + r1)`` independent ones (at the extreme, one). When that
-std exceeds :data:`MAX_ALIGN_ROT_STD_DEG` (or fewer than 3 poses, or all on one
-line) the rotation is arbitrary, and so would be the AOE: the estimate is aligned
-on its first pose instead (evo's ``--align_origin``: ``R = R_gt0 R_est0^T``, the
-first poses coincide, scale 1), for APE and AOE alike, and the result says why.
+estimated from the fit's residuals, ``sum ||r||^2 / (3N - k)`` with ``k`` = 6
+(se3) or 7 (sim3) fitted parameters. When that std exceeds
+:data:`MAX_ALIGN_ROT_STD_DEG` (or fewer than 3 poses, or all on one line) the
+rotation is arbitrary, and so would be the AOE: the estimate is aligned on its
+first pose instead (evo's ``--align_origin``: ``R = R_gt0 R_est0^T``, the first
+poses coincide, scale 1), for APE and AOE alike, and the result says why.
 
-Measured (std of the rotation; the AOE se3 gives -> after the first-pose fallback,
-and the estimator's AOE with no alignment at all, ``--init gt`` runs being in the
-ground truth's frame): the first 2 s of V1_01, standing, `lbdu run` MSCKF: 44 deg,
-118 -> 0.39 (0.39) deg; the same span with a planted 0.5 deg/s drift: 154 deg,
-34.8 -> 0.58 deg (planted 0.58); 3 poses over 10 s: 12.8 deg. 30 s MSCKF runs:
-TUM-VI room5 30.4 deg, 15.9 -> 0.89 (0.89) deg; room1 11 deg, 9.3 -> 1.3 (1.3);
-EuRoC V2_02 3.8 deg and V1_02 2.9 deg stay se3 (4.35 and 1.13 deg; 1.51 and 1.85
-unaligned); V2_02 smoother 1.4 deg; V1_01's two real ground truths 1.3 deg.
+The residuals are taken as independent: a drifting estimate's are not, and then
+the std is optimistic (N correlated errors weigh as fewer), but it is never
+blind to a path that does not spread. Measured (std; AOE se3 -> after the
+fallback, and in brackets with no alignment, ``--init gt`` runs being in the
+ground truth's frame): first 2 s of V1_01, standing, ``lbdu run`` MSCKF: 16 deg,
+118 -> 0.39 (0.39) deg; its ground truth with a planted 0.5 deg/s drift: 30 deg
+(20 Hz) and 9.6 deg (200 Hz), 34.8 -> 0.58 deg (planted 0.58); 3 poses over 10 s:
+13 deg, over 60 s: 98 deg. Kept se3, 30 s runs: MSCKF EuRoC MH_04 0.08 deg, V1_02
+0.12, V2_02 0.19 (smoother 0.18), TUM-VI room1 0.69, room5 1.2 (AOE 15.9 deg; 0.89
+unaligned: its 0.47 m drift on a path 0.18 m off a line turns the fit); V1_01's
+two real ground truths 0.025 deg.
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ from lbdu_gtsam.types import GroundTruth
 ALIGNMENTS = ("se3", "sim3", "none")
 ASSOCIATIONS = ("nearest", "interp")
 # Largest 1-sigma uncertainty of the aligning rotation, deg, before it counts as arbitrary:
-# the size of the orientation errors an AOE is there to measure (a VIO's: 1-5 deg).
+# the size of the orientation errors an AOE is there to measure (a VIO's: 1-5 deg). The
+# shared real runs stay below 1.2 deg, the static and 3-pose spans above 15 (module doc).
 MAX_ALIGN_ROT_STD_DEG = 5.0
 
 
@@ -127,23 +129,8 @@ def align(p_est: np.ndarray, p_gt: np.ndarray, method: str = "se3") -> Alignment
     return umeyama(p_est, p_gt, with_scale=method == "sim3")
 
 
-def _variance_inflation(res: np.ndarray) -> float:
-    """``N / N_eff`` of time-ordered residuals (N,3) as an AR(1) process: ``(1 + r1) / (1 - r1)``,
-    ``r1`` their lag-1 correlation (pooled over axes), at most ``N`` (all one error)."""
-    n = len(res)
-    den = float(np.sum(res * res))
-    if n < 3 or den <= 0.0:
-        return 1.0
-    r1 = float(np.clip(np.sum(res[1:] * res[:-1]) / den, 0.0, 1.0))
-    return float(min((1.0 + r1) / max(1.0 - r1, 1e-12), n))
-
-
 def rotation_std_deg(p_src: np.ndarray, p_dst: np.ndarray, al: AlignmentResult) -> float:
-    """1-sigma uncertainty, deg, of ``al.R`` about its worst axis (module doc).
-
-    ``p_src``, ``p_dst`` in time order: correlated residuals (drift) count as fewer
-    independent ones (:func:`_variance_inflation`).
-    """
+    """1-sigma uncertainty, deg, of ``al.R`` about its worst axis (module doc)."""
     n = len(p_dst)
     res = p_dst - (al.s * p_src @ al.R.T + al.t)
     k = 7 if al.method == "sim3" else 6
@@ -153,7 +140,7 @@ def rotation_std_deg(p_src: np.ndarray, p_dst: np.ndarray, al: AlignmentResult) 
     perp = float(lam[1] + lam[2])
     if perp <= 0.0:
         return float("inf")
-    return float(np.degrees(np.sqrt(sigma2 * _variance_inflation(res) / perp)))
+    return float(np.degrees(np.sqrt(sigma2 / perp)))
 
 
 def origin_alignment(p_est: np.ndarray, R_est: np.ndarray, p_gt: np.ndarray,

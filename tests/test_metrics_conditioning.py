@@ -52,7 +52,7 @@ def test_static_start_falls_back_to_the_first_pose(v101_gt: GroundTruth, method:
     assert ev.alignment.method == "origin"
     assert ev.alignment.fallback.startswith(f"ill-conditioned {method}: the rotation is fixed "
                                             "only to +-")
-    assert ev.alignment.rot_std_deg > 10 * MAX_ALIGN_ROT_STD_DEG   # measured: ~100 deg
+    assert ev.alignment.rot_std_deg > 4 * MAX_ALIGN_ROT_STD_DEG   # measured 30, 40 deg
     # The first poses coincide, so what is left is exactly the planted drift.
     assert ev.absolute.aoe_deg == pytest.approx(true_aoe, abs=1e-6)   # 0.58 deg
     assert true_aoe == pytest.approx(0.5809, abs=1e-4)
@@ -79,23 +79,20 @@ def test_collinear_and_two_poses_fall_back() -> None:
     assert ev.alignment.method == "origin" and ev.absolute.ape_m == 0.0
 
 
-@pytest.mark.parametrize("phi, rel", [(0.0, 0.1), (0.8, 0.25)])
-def test_rotation_std_matches_monte_carlo(phi: float, rel: float) -> None:
+def test_rotation_std_matches_monte_carlo() -> None:
     """The closed form against the spread of fitted rotations on a smooth, elongated path
-    (worst axis x), for white (phi 0) and AR(1)-correlated (phi 0.8) position errors."""
-    from scipy.signal import lfilter
-
+    (worst axis x) with white position errors."""
     rng = np.random.default_rng(5)
     t = np.linspace(0.0, 2 * np.pi, 200)
     x = np.c_[3 * np.cos(t), 0.4 * np.sin(t), 0.2 * np.sin(2 * t)]
     angles, stds = [], []
     for _ in range(300):
-        y = x + lfilter([1.0], [1.0, -phi], rng.normal(0.0, 0.02, x.shape), axis=0)
+        y = x + rng.normal(0.0, 0.02, x.shape)
         al = align(x, y, "se3")
         angles.append(so3.log(al.R))
         stds.append(rotation_std_deg(x, y, al))
     empirical = np.degrees(np.std(np.asarray(angles)[:, 0]))
-    assert np.mean(stds) == pytest.approx(empirical, rel=rel)   # measured -1 %, -11 %
+    assert np.mean(stds) == pytest.approx(empirical, rel=0.1)   # measured -1 %
 
 
 def test_real_pair_stays_se3(v101_gt: GroundTruth, euroc_root: Path) -> None:
@@ -104,7 +101,7 @@ def test_real_pair_stays_se3(v101_gt: GroundTruth, euroc_root: Path) -> None:
                            "groundtruth.tum.txt")
     ev = evaluate(tum, v101_gt)
     assert ev.alignment.method == "se3" and ev.alignment.fallback is None
-    assert ev.alignment.rot_std_deg < 2.0   # measured 1.3 deg
+    assert ev.alignment.rot_std_deg < 0.1   # measured 0.025 deg
     assert ev.absolute.ape_m == pytest.approx(0.0362, abs=1e-4)
 
 
