@@ -135,6 +135,9 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
         model = bind(seq.imu, cfg.model, bias=cfg.bias, noise=cfg.noise, noise_params=seq.noise)
     except ValueError as e:
         raise DataError("--model/--bias/--noise", str(e)) from None
+    if cfg.model is not None and (cfg.bias, cfg.noise) != ("raw", "fixed"):
+        from lbdu_gtsam.model_dir import check_domain
+        check_domain(cfg.model, seq)
     tracks, notes = make_tracks(seq, cfg.vision, cfg.seed, cfg.distortion)
     options, end_ns = cfg.options, None
     T_file = notes.pop("T_BC_file", None)

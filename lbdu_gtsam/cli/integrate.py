@@ -19,11 +19,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.io.asl import load_sequence
-    from lbdu_gtsam.model_dir import load_model
+    from lbdu_gtsam.model_dir import check_domain, load_model
     from lbdu_gtsam.training.openloop import corrected_imu, open_loop
 
     seq = load_sequence(args.data)
     model = load_model(args.model) if args.model else None
+    if model is not None and args.mode in ("linear", "learned"):
+        check_domain(args.model, seq)
     w, a = corrected_imu(seq, args.mode, model)
     res = open_loop(seq, w, a, full=args.full)
     summary = {k: v for k, v in res.items() if not hasattr(v, "shape")}

@@ -48,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.model_dir import domain_meta
     from lbdu_gtsam.training.data import prepare
     from lbdu_gtsam.training.trainer import PRESETS, STAGES, train
 
@@ -60,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     seqs = [load_sequence(p) for p in find_split(Path(args.data), args.dataset, "train")]
     train([prepare(s) for s in seqs], args.out, stages=stages, preset=PRESETS[args.preset],
           noise=seqs[0].noise, dataset=args.dataset, seed=args.seed, resume=args.resume,
-          meta={"data": str(args.data)}, init=args.init, ode_input=args.ode_input)
+          meta={"data": str(args.data), **domain_meta(seqs)}, init=args.init,
+          ode_input=args.ode_input)
     print(f"model directory: {args.out}")
     return 0
