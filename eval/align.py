@@ -160,6 +160,12 @@ def align_poses(p_est: np.ndarray, R_est: np.ndarray, p_gt: np.ndarray, R_gt: np
     """
     if method == "none":
         return align(p_est, p_gt, method)
+    with np.errstate(over="ignore"):
+        overflow = not np.isfinite(np.sum(np.square(p_est)))
+    if overflow:
+        # Positions whose squares overflow: no alignment is meaningful, the first pose's neither.
+        raise DataError("estimate", f"positions up to {np.max(np.abs(p_est)):.3g} m cannot be "
+                        "aligned: the estimator diverged", field="p_WB")
     try:
         al = align(p_est, p_gt, method)
     except DataError:

@@ -11,6 +11,7 @@ import pytest
 
 from lbdu_gtsam import so3
 from lbdu_gtsam.cli import main
+from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimatorResult
 from lbdu_gtsam.eval.align import MAX_ALIGN_ROT_STD_DEG, align, align_poses, rotation_std_deg
 from lbdu_gtsam.eval.metrics import evaluate
@@ -77,6 +78,15 @@ def test_collinear_and_two_poses_fall_back() -> None:
     ev = evaluate(GroundTruth(t[:2], p[:2], so3.quat_from_matrix(R[:2])),
                   GroundTruth(t[:2], p[:2], so3.quat_from_matrix(R[:2])))
     assert ev.alignment.method == "origin" and ev.absolute.ape_m == 0.0
+
+
+def test_overflowing_positions_stay_an_error() -> None:
+    """A diverged estimate is not rescued by the fallback: the runner records it as diverged."""
+    R = np.tile(np.eye(3), (5, 1, 1))
+    p = np.c_[np.arange(5.0), np.arange(5.0) ** 2, np.zeros(5)]
+    with pytest.raises(DataError, match=r"positions up to 1e\+200 m cannot be aligned: the "
+                       "estimator diverged"):
+        align_poses(p * 1e200 / 16, R, p, R)
 
 
 def test_rotation_std_matches_monte_carlo() -> None:
