@@ -189,7 +189,9 @@ class Evaluation:
             "n_associated": self.n_associated, "path_length_m": self.path_length_m,
             "duration_s": self.duration_s, "association": self.association,
             "align": self.alignment.method, "alignment": self.alignment.description,
-            "align_rot_std_deg": self.alignment.rot_std_deg, "align_scale": self.alignment.s,
+            "align_rot_std_deg": (None if self.alignment.rot_std_deg is None
+                                  else nan_none(self.alignment.rot_std_deg)),
+            "align_scale": self.alignment.s,
             "align_R": self.alignment.R.tolist(), "align_t_m": self.alignment.t.tolist(),
             "est_span_s": self.coverage.est_span_s, "gt_covered_s": self.coverage.gt_covered_s,
             "n_estimates": self.coverage.n_estimates,

@@ -28,7 +28,8 @@ accelerometer_random_walk: 3.0000e-3
 
 def _seq(tmp_path: Path, *, n: int = 20, period_ns: int = 5_000_000, row: int | None = None,
          col: int = 0, value: float = 0.0, yaml: str | None = IMU_YAML) -> Path:
-    """An ASL folder of ``n`` samples at rest; sample ``row`` gets ``value`` in data column ``col``."""
+    """An ASL folder of ``n`` samples at rest; sample ``row`` gets ``value`` in column ``col``
+    of the data (0: w_x ... 5: a_z)."""
     u = np.tile([0.01, -0.02, 0.03, 0.1, 0.2, 9.8], (n, 1))
     if row is not None:
         u[row, col] = value

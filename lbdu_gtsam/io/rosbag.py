@@ -160,7 +160,8 @@ def _read_imu(reader: Any, conn: Any, path: Path) -> tuple[ImuSamples, str]:
         raise DataError(path, f"message {int(np.argmax(bad))}: NaN or inf in angular_velocity or "
                         "linear_acceleration (expected finite numbers)", field=conn.topic)
     imu = ImuSamples(t_ns, gyro, accel)
-    check_range(path, imu, field=conn.topic, item="message")  # bags state no range or rate: the defaults
+    # Bags state no range or rate: the defaults.
+    check_range(path, imu, field=conn.topic, item="message")
     check_rate(path, imu, field=conn.topic)
     return imu, frame
 
