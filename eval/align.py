@@ -17,6 +17,32 @@ Alignment is Umeyama's closed form (PAMI 1991) over the associated positions, in
 SE(3) (default, as the paper), Sim(3) (also scale, for monocular estimates) or
 none. The result maps the estimate's world frame into the ground truth's:
 ``p' = s R p + t``, ``R_WB' = R R_WB``.
+
+Conditioning (:func:`align_poses`). Positions fix the rotation only as well as
+they spread: for residuals of per-axis std ``sigma`` the least-squares rotation has
+covariance ``sigma^2 (tr(S) I - S)^-1``, ``S`` the scatter matrix of the centered
+estimate positions times ``s^2`` (the Fisher information of point registration,
+``y = s R x + t``). Its worst axis is the path's main direction, with std
+``sigma / sqrt(l2 + l3)`` (``l1 >= l2 >= l3`` the eigenvalues of ``S``, i.e. the
+squared singular values of the centered, scaled positions). ``sigma^2`` is
+estimated from the fit's residuals, ``sum ||r||^2 / (3N - k)`` with ``k`` = 6
+(se3) or 7 (sim3) fitted parameters. When that std exceeds
+:data:`MAX_ALIGN_ROT_STD_DEG` (or fewer than 3 poses, or all on one line) the
+rotation is arbitrary, and so would be the AOE: the estimate is aligned on its
+first pose instead (evo's ``--align_origin``: ``R = R_gt0 R_est0^T``, the first
+poses coincide, scale 1), for APE and AOE alike, and the result says why.
+
+The residuals are taken as independent: a drifting estimate's are not, and then
+the std is optimistic (N correlated errors weigh as fewer), but it is never
+blind to a path that does not spread. Measured (std; AOE se3 -> after the
+fallback, and in brackets with no alignment, ``--init gt`` runs being in the
+ground truth's frame): first 2 s of V1_01, standing, ``lbdu run`` MSCKF: 16 deg,
+118 -> 0.39 (0.39) deg; its ground truth with a planted 0.5 deg/s drift: 30 deg
+(20 Hz) and 9.6 deg (200 Hz), 34.8 -> 0.58 deg (planted 0.58); 3 poses over 10 s:
+13 deg, over 60 s: 98 deg. Kept se3, 30 s runs: MSCKF EuRoC MH_04 0.08 deg, V1_02
+0.12, V2_02 0.19 (smoother 0.18), TUM-VI room1 0.69, room5 1.2 (AOE 15.9 deg; 0.89
+unaligned: its 0.47 m drift on a path 0.18 m off a line turns the fit); V1_01's
+two real ground truths 0.025 deg.
 """
 
 from __future__ import annotations
@@ -30,6 +56,10 @@ from lbdu_gtsam.types import GroundTruth
 
 ALIGNMENTS = ("se3", "sim3", "none")
 ASSOCIATIONS = ("nearest", "interp")
+# Largest 1-sigma uncertainty of the aligning rotation, deg, before it counts as arbitrary:
+# the size of the orientation errors an AOE is there to measure (a VIO's: 1-5 deg). The
+# shared real runs stay below 1.2 deg, the static and 3-pose spans above 15 (module doc).
+MAX_ALIGN_ROT_STD_DEG = 5.0
 
 
 @dataclass(frozen=True)
@@ -40,6 +70,15 @@ class AlignmentResult:
     t: np.ndarray
     s: float
     method: str
+    # The 1-sigma uncertainty of R about its worst axis (module doc), deg; None: not fitted.
+    rot_std_deg: float | None = None
+    # Why the requested alignment was replaced by the first-pose one ('origin').
+    fallback: str | None = None
+
+    @property
+    def description(self) -> str:
+        """One line: ``se3``, or ``origin (ill-conditioned se3: ...)``."""
+        return self.method if self.fallback is None else f"{self.method} ({self.fallback})"
 
     def apply(self, p: np.ndarray, R_WB: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Aligned positions (N,3) m and orientations (N,3,3) of an estimate."""
@@ -88,6 +127,59 @@ def align(p_est: np.ndarray, p_gt: np.ndarray, method: str = "se3") -> Alignment
     if method not in ALIGNMENTS:
         raise ValueError(f"alignment must be one of {ALIGNMENTS}, got {method!r}")
     return umeyama(p_est, p_gt, with_scale=method == "sim3")
+
+
+def rotation_std_deg(p_src: np.ndarray, p_dst: np.ndarray, al: AlignmentResult) -> float:
+    """1-sigma uncertainty, deg, of ``al.R`` about its worst axis (module doc)."""
+    n = len(p_dst)
+    res = p_dst - (al.s * p_src @ al.R.T + al.t)
+    k = 7 if al.method == "sim3" else 6
+    sigma2 = float(np.sum(res * res)) / max(3 * n - k, 1)
+    # The fit moves s * p_src: its spread is the lever that fixes the rotation.
+    lam = (al.s * np.linalg.svd(p_src - p_src.mean(0), compute_uv=False)) ** 2
+    perp = float(lam[1] + lam[2])
+    if perp <= 0.0:
+        return float("inf")
+    return float(np.degrees(np.sqrt(sigma2 / perp)))
+
+
+def origin_alignment(p_est: np.ndarray, R_est: np.ndarray, p_gt: np.ndarray,
+                     R_gt: np.ndarray, why: str, rot_std_deg: float | None = None
+                     ) -> AlignmentResult:
+    """The rigid motion that puts the estimate's first pose on the ground truth's first;
+    ``why`` and ``rot_std_deg`` describe the fit it replaces."""
+    R = R_gt[0] @ R_est[0].T
+    return AlignmentResult(R, p_gt[0] - R @ p_est[0], 1.0, "origin", rot_std_deg, why)
+
+
+def align_poses(p_est: np.ndarray, R_est: np.ndarray, p_gt: np.ndarray, R_gt: np.ndarray,
+                method: str = "se3") -> AlignmentResult:
+    """:func:`align`, falling back to :func:`origin_alignment` when ill-conditioned.
+
+    Poses: positions (N,3) m, orientations ``R_WB`` (N,3,3), associated row by row.
+    """
+    if method == "none":
+        return align(p_est, p_gt, method)
+    with np.errstate(over="ignore"):
+        overflow = not np.isfinite(np.sum(np.square(p_est)))
+    if overflow:
+        # Positions whose squares overflow: no alignment is meaningful, the first pose's neither.
+        raise DataError("estimate", f"positions up to {np.max(np.abs(p_est)):.3g} m cannot be "
+                        "aligned: the estimator diverged", field="p_WB")
+    try:
+        al = align(p_est, p_gt, method)
+    except DataError:
+        return origin_alignment(p_est, R_est, p_gt, R_gt, f"ill-conditioned {method}: "
+                                f"{len(p_est)} poses do not fix a rotation (fewer than 3, or "
+                                "all on one line)")
+    std = rotation_std_deg(p_est, p_gt, al)
+    if std <= MAX_ALIGN_ROT_STD_DEG:
+        return AlignmentResult(al.R, al.t, al.s, al.method, rot_std_deg=std)
+    lam = np.linalg.svd(p_gt - p_gt.mean(0), compute_uv=False) ** 2 / len(p_gt)
+    return origin_alignment(p_est, R_est, p_gt, R_gt, f"ill-conditioned {method}: the rotation "
+                            f"is fixed only to +-{std:.3g} deg > {MAX_ALIGN_ROT_STD_DEG:g} deg; "
+                            f"the {len(p_gt)} ground-truth positions lie within "
+                            f"{np.sqrt(lam[1] + lam[2]):.3g} m (RMS) of a line", std)
 
 
 def _subset(traj: GroundTruth, idx: np.ndarray) -> GroundTruth:
