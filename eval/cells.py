@@ -31,6 +31,7 @@ from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval.align import align
 from lbdu_gtsam.eval.grid import Cell
 from lbdu_gtsam.eval.metrics import relative_errors
+from lbdu_gtsam.io.atomic import atomic_path
 from lbdu_gtsam.types import Sequence, seconds
 
 SERIES = "series.npz"
@@ -136,6 +137,11 @@ def _model_for(ctx: dict, dataset: str, cell: Cell) -> str | None:
     return models.get(dataset, models.get("*"))
 
 
+def _save_series(cell_dir: Path, series: dict[str, np.ndarray]) -> None:
+    with atomic_path(cell_dir / SERIES) as tmp:
+        np.savez_compressed(tmp, **series)
+
+
 def run_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
     """An estimator cell: ``lbdu run`` with the cell's modes, protocol and seed.
 
@@ -162,7 +168,7 @@ def run_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
         raise ValueError(f"no metrics for {cell.key}: {metrics.get('note')}")
     series = cell_series(seq, result.t_ns, result.p_WB, result.q_WB_wxyz, result.b,
                          result.cov_diag, outage)
-    np.savez_compressed(cell_dir / SERIES, **series)
+    _save_series(cell_dir, series)
     out = {k: v for k, v in metrics.items() if not k.startswith("align_")}
     out.update(summary(series), dataset=seq.dataset)
     if outage is not None:
@@ -187,8 +193,7 @@ def run_openloop_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
     w, a = corrected_imu(seq, cell.bias, load_model(path) if path else None)
     # Strapdown needs the GT velocity at the start (TUM-VI's mocap has none): gyro only there.
     res = open_loop(seq, w, a, full=seq.gt.v_WB is not None)
-    np.savez_compressed(cell_dir / SERIES, **{k: res[k] for k in ("t_s", "aoe_deg", "pos_err_m")
-                                              if k in res})
+    _save_series(cell_dir, {k: res[k] for k in ("t_s", "aoe_deg", "pos_err_m") if k in res})
     keys = ("aoe_mean_deg", "aoe_max_deg", "aoe_rms_deg", "pos_mean_m", "pos_max_m",
             "vel_mean_mps")
     return {**{k: res.get(k) for k in keys}, "dataset": seq.dataset,

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from lbdu_gtsam.eval.metrics import path_length, relative_errors
+from lbdu_gtsam.io.atomic import atomic_path
 
 DRIFT_FRACTIONS = (0.025, 0.05, 0.075, 0.10)
 
@@ -95,6 +96,6 @@ def plot_drift_boxplot(results: Mapping[str, Sequence[DriftResult]] | Sequence[D
         ax.set_title(title)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=150)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=150)
     return path

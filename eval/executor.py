@@ -21,6 +21,7 @@ from typing import Callable
 from tqdm import tqdm
 
 from lbdu_gtsam.eval.grid import Cell, dumps
+from lbdu_gtsam.io.atomic import write_text
 
 # A cell function: (cell, cell_dir, context) -> JSON-able metrics dict.
 CellFn = Callable[[Cell, Path, dict], dict]
@@ -40,10 +41,8 @@ def _run_guarded(fn: CellFn, cell: Cell, cell_dir: str, context: dict) -> tuple[
         metrics = fn(cell, cell_dir_p, context)
     except Exception:  # noqa: BLE001 - every failure is recorded and reported, not hidden
         return cell.key, None, traceback.format_exc()
-    # Write then rename: an interrupted sweep never leaves a half-written result behind.
-    tmp = cell_dir_p / "result.json.tmp"
-    tmp.write_text(dumps({"cell": cell.to_json(), "metrics": metrics}))
-    os.replace(tmp, cell_dir_p / "result.json")
+    # Atomic: an interrupted sweep never leaves a half-written result behind.
+    write_text(cell_dir_p / "result.json", dumps({"cell": cell.to_json(), "metrics": metrics}))
     return cell.key, metrics, None
 
 
@@ -85,7 +84,7 @@ def run_cells(fn: CellFn, cells: list[Cell], out_dir: Path, context: dict, *,
             bar.write(f"cell failed: {key}: {err.strip().splitlines()[-1]}")
     bar.close()
     if failed:
-        (out_dir / "failed.json").write_text(dumps(failed))
+        write_text(out_dir / "failed.json", dumps(failed))
     elif (out_dir / "failed.json").exists():
         (out_dir / "failed.json").unlink()
     return SweepResult(results, failed, skipped)

@@ -21,6 +21,7 @@ from pathlib import Path
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval.executor import SweepResult, run_cells
 from lbdu_gtsam.eval.grid import Cell, dumps, expand
+from lbdu_gtsam.io.atomic import write_text
 
 RAW_FIXED = ("raw", "fixed")
 LEARNED_LEARNED = ("learned", "learned")
@@ -236,7 +237,7 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
               "git": git_state(Path(__file__).resolve().parent), "versions": _versions(),
               "command": argv if argv is not None else ["python", *sys.argv],
               "cells": [c.key for c in cells]}
-    (out / "config.json").write_text(dumps(config) + "\n")
+    write_text(out / "config.json", dumps(config) + "\n")
     ctx = {"sequences": seqs, "models": models, "duration_s": duration_s,
            "options": options or {}}
     fn = getattr(cell_module, exp.cell_fn)
@@ -258,7 +259,8 @@ def _check_resume(out: Path, settings: dict) -> None:
     differ = [k for k, v in settings.items() if json.loads(dumps(v)) != old.get(k)]
     if differ:
         raise DataError(path, f"this run directory was made with other settings "
-                        f"({', '.join(differ)}); use a new --out", field=differ[0])
+                        f"({', '.join(differ)}); use a new --out, or --overwrite to start afresh",
+                        field=differ[0])
 
 
 def write_metrics(out: Path, cells: list[Cell], res: SweepResult) -> Path:
@@ -268,5 +270,5 @@ def write_metrics(out: Path, cells: list[Cell], res: SweepResult) -> Path:
     failed = [{"cell": c.to_json(), "error": res.failed[c.key].strip().splitlines()[-1],
                "traceback": res.failed[c.key]} for c in cells if c.key in res.failed]
     path = out / "metrics.json"
-    path.write_text(dumps({"cells": rows, "failed": failed}) + "\n")
+    write_text(path, dumps({"cells": rows, "failed": failed}) + "\n")
     return path

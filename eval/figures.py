@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lbdu_gtsam.io.atomic import atomic_path
+
 # (t_s, median, lo, hi): one method's curve with its band over repeats (lo = hi = median
 # for one repeat).
 Band = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -27,9 +29,11 @@ def save(fig, stem: Path) -> list[Path]:
     stem.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     paths = [stem.with_suffix(".png"), stem.with_suffix(".pdf")]
-    fig.savefig(paths[0], dpi=150)
+    with atomic_path(paths[0]) as tmp:
+        fig.savefig(tmp, dpi=150)
     # A fixed creation date keeps regenerated PDFs byte-identical.
-    fig.savefig(paths[1], metadata={"CreationDate": None})
+    with atomic_path(paths[1]) as tmp:
+        fig.savefig(tmp, metadata={"CreationDate": None})
     return paths
 
 

@@ -25,6 +25,7 @@ from lbdu_gtsam.eval.cells import SERIES
 from lbdu_gtsam.eval.experiments import LEARNED_LEARNED, MODE_LABELS, RAW_FIXED, short_name
 from lbdu_gtsam.eval.grid import Cell, cell_from_json
 from lbdu_gtsam.eval.tables import method_table, summarize
+from lbdu_gtsam.io.atomic import atomic_path, write_text
 
 METRICS = {"APE": "ape_m", "AOE": "aoe_deg", "RPE": "rpe_m", "ROE": "roe_deg",
            "rec. RPE": "recovery_rpe_m", "NEES pos": "nees_pos_mean",
@@ -44,6 +45,8 @@ class Rows:
         self.rows: list[tuple[Cell, dict]] = [(cell_from_json(r["cell"]), r["metrics"])
                                               for r in doc["cells"]]
         self.failed: list[dict] = doc.get("failed", [])
+        self.fig_dir = self.dir / FIG_DIR       # where the figures are drawn
+        self.missing: list[Path] = []           # finished cells' series.npz not found
 
     def where(self, **kw) -> list[tuple[Cell, dict]]:
         return [(c, m) for c, m in self.rows if all(_field(c, k) == v for k, v in kw.items())]
@@ -60,9 +63,17 @@ class Rows:
     def series(self, cell: Cell) -> dict[str, np.ndarray] | None:
         path = self.dir / "cells" / cell.key / SERIES
         if not path.is_file():
+            if path not in self.missing:
+                self.missing.append(path)
             return None
-        with np.load(path) as z:
-            return {k: z[k] for k in z.files}
+        try:
+            with np.load(path) as z:
+                return {k: z[k] for k in z.files}
+        # A truncated or corrupt .npz fails in many ways (EOFError, BadZipFile, zlib.error,
+        # the header parser's TokenError): all mean the same unreadable file.
+        except Exception as e:  # noqa: BLE001
+            raise DataError(path, f"unreadable ({type(e).__name__}: {e}); delete the cell "
+                            "folder and rerun `lbdu experiment` to redo it") from None
 
     @property
     def sequences(self) -> list[str]:
@@ -289,7 +300,7 @@ def _figures_for_group(rows: Rows, seq: str, fixed: dict, methods: dict[str, dic
     from lbdu_gtsam.eval.drift import plot_drift_boxplot, relative_drift
     from lbdu_gtsam.vision.protocols import parse_distortion, pixel_shift_px
 
-    out_dir = rows.dir / FIG_DIR
+    out_dir = rows.fig_dir
     title = f"{short_name(seq)} {tag}"
     o = proto.get("outage")
     outage = (float(o[0]), float(o[1])) if o is not None else None
@@ -375,7 +386,7 @@ def _figures_nees(rows: Rows, seq: str, mode: tuple[str, str]) -> list[Path]:
         if curves:
             stem = f"nees_{key[5:]}_{short_name(seq)}_{mode_label(mode).replace('+', '')}"
             paths += figures.nees_over_time(
-                curves, rows.dir / FIG_DIR / stem, ylabel=f"{what} NEES (diag., dof 3)",
+                curves, rows.fig_dir / stem, ylabel=f"{what} NEES (diag., dof 3)",
                 title=f"{short_name(seq)} {mode_label(mode)}: {what} NEES")
     return paths
 
@@ -395,7 +406,7 @@ def _figure_outage(rows: Rows, seq: str, est: str, proto: dict) -> list[Path]:
     return figures.outage_summary([f"{d:g} s" for d in durs], per_duration("ape_m"),
                                   per_duration("recovery_rpe_m"), pos,
                                   (float(o[0]), float(o[1])),
-                                  rows.dir / FIG_DIR / f"outage_{short_name(seq)}_{est}",
+                                  rows.fig_dir / f"outage_{short_name(seq)}_{est}",
                                   title=f"{short_name(seq)} {est}: outage and recovery "
                                   f"((c): {o[1]:g} s outage, pre-outage alignment)")
 
@@ -409,7 +420,7 @@ def _figures_open_loop(rows: Rows) -> list[Path]:
                       if (b := _band(rows, key, sequence=seq, bias=m)) is not None}
             panels.append((ylabel, curves))
         if panels[0][1]:
-            paths += figures.error_over_time(panels, rows.dir / FIG_DIR / f"openloop_{short_name(seq)}",
+            paths += figures.error_over_time(panels, rows.fig_dir / f"openloop_{short_name(seq)}",
                                              title=f"{short_name(seq)}: open-loop integration")
     return paths
 
@@ -421,8 +432,18 @@ def write_report(run_dir: str | Path) -> list[Path]:
     if name not in TABLES:
         raise DataError(rows.dir / "config.json", f"unknown experiment {name!r}", field="experiment")
     tables = rows.dir / "tables.md"
-    tables.write_text(tables_markdown(rows))
-    paths = [tables]
-    if rows.rows:
-        paths += _figures_open_loop(rows) if name == "open-loop" else _figures_estimator(rows)
+    write_text(tables, tables_markdown(rows))
+    # The figures are drawn into a new folder that replaces the old one whole: a figure
+    # that cannot be redrawn is gone, never left stale; a failure keeps the old folder.
+    with atomic_path(rows.dir / FIG_DIR) as staging:
+        staging.mkdir()
+        rows.fig_dir = staging
+        figs = []
+        if rows.rows:
+            figs = _figures_open_loop(rows) if name == "open-loop" else _figures_estimator(rows)
+    paths = [tables] + [rows.dir / FIG_DIR / p.relative_to(staging) for p in figs]
+    if rows.missing:
+        raise DataError(rows.missing[0], f"not found ({len(rows.missing)} finished cells "
+                        "lack their series.npz): tables.md rewritten, the figures drawn "
+                        "without those cells and the figures that need them removed")
     return paths

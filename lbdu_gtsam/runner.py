@@ -26,6 +26,7 @@ import numpy as np
 
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
+from lbdu_gtsam.io.atomic import atomic_path, write_text
 from lbdu_gtsam.types import Sequence
 
 ESTIMATORS: dict[str, str] = {
@@ -205,8 +206,8 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
                         "span it ran over)")
     write_tum(out / "trajectory.tum", result.t_ns, result.p_WB, result.q_WB_wxyz)
     if result.cov_diag is not None:
-        np.save(out / "cov_diag.npy", result.cov_diag)
-    np.save(out / "bias.npy", result.b)
+        _save_npy(out / "cov_diag.npy", result.cov_diag)
+    _save_npy(out / "bias.npy", result.b)
     for name, (t, p, q) in result.trajectories.items():
         write_tum(out / f"trajectory_{name}.tum", t, p, q)
     metrics = evaluate(problem.seq, result)
@@ -222,6 +223,11 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     return result, metrics
 
 
+def _save_npy(path: Path, a: np.ndarray) -> None:
+    with atomic_path(path) as tmp:
+        np.save(tmp, a)
+
+
 def _write_json(path: Path, obj: dict) -> None:
     def default(x):
         if isinstance(x, np.ndarray):
@@ -229,4 +235,4 @@ def _write_json(path: Path, obj: dict) -> None:
         if isinstance(x, np.generic):
             return x.item()
         return str(x)
-    path.write_text(json.dumps(obj, indent=2, default=default) + "\n")
+    write_text(path, json.dumps(obj, indent=2, default=default) + "\n")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lbdu_gtsam.cli.args import nonneg_float, positive_float
 from lbdu_gtsam.cli.info import add_source_args
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.types import GroundTruth, Sequence
@@ -22,10 +23,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("seq", help="ASL sequence folder or ROS bag")
     p.add_argument("--to", choices=sorted(TARGETS), required=True,
                    help="ros1 (.bag file), ros2 (sqlite3 folder) or ros2-mcap (folder)")
-    p.add_argument("--out", required=True, help="output path (must not exist)")
-    p.add_argument("--start", type=float, default=0.0,
+    p.add_argument("--out", required=True, help="output path (must not exist; written under "
+                   "a temporary name and renamed when complete)")
+    p.add_argument("--start", type=nonneg_float, default=0.0,
                    help="start, s after the first IMU sample (default: 0)")
-    p.add_argument("--duration", type=float, default=None,
+    p.add_argument("--duration", type=positive_float, default=None,
                    help="length in s (default: to the end)")
     add_source_args(p)
     p.set_defaults(func=run)

@@ -5,13 +5,17 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lbdu_gtsam.cli.args import add_overwrite, positive_int
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the whole toolkit end to end on simulated (or real) data")
     p.add_argument("--data", help="EuRoC or TUM-VI root (default: simulate small data sets)")
-    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    p.add_argument("--out", default="runs/demo",
+                   help="output folder, new or empty (default runs/demo)")
+    add_overwrite(p)
     p.add_argument("--quick", action="store_true", help="shorter data and training (for CI)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads (default 2)")
     p.set_defaults(func=run)
 
 
@@ -19,7 +23,10 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from lbdu_gtsam.demo import results_table, run_demo
+    from lbdu_gtsam.io.out_dir import prepare_out_dir
 
+    prepare_out_dir(args.out, overwrite=args.overwrite,
+                    inputs=(Path(args.data),) if args.data else ())
     torch.set_num_threads(args.threads)
     s = run_demo(Path(args.out), Path(args.data) if args.data else None, quick=args.quick)
     print()

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_float, probability
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("diagnose", help="diagnose IMU residuals against ground truth")
@@ -16,21 +18,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=["raw", "linear", "learned"],
                    help="residuals under the raw measurements, the model's Linear calibration "
                    "or its learned bias and noise (default: learned with --model, else raw)")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--window", type=float, default=1.0, help="trace window, s (default 1)")
-    p.add_argument("--segment", type=float, default=20.0,
+    p.add_argument("--out", required=True, help="output folder (new or empty)")
+    add_overwrite(p)
+    p.add_argument("--window", type=positive_float, default=1.0, help="trace window, s (default 1)")
+    p.add_argument("--segment", type=positive_float, default=20.0,
                    help="bias nuisance segment, s (default 20)")
-    p.add_argument("--alpha", type=float, default=0.01, help="family-wise level (default 0.01)")
+    p.add_argument("--alpha", type=probability, default=0.01, help="family-wise level (default 0.01)")
     p.add_argument("--vision", help="also run the estimators with these tracks, test their "
                    "innovations and, with a fix, compare their APE/RPE before and after it on "
                    "the held-out data: simulate | tracks:FILE | klt (one --data sequence for a "
                    "file)")
     p.add_argument("--estimators", default="msckf,smoother,batch",
                    help="with --vision: comma-separated, of msckf, smoother, batch (default all)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic tracks")
-    p.add_argument("--duration", type=float, metavar="S",
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the synthetic tracks")
+    p.add_argument("--duration", type=positive_float, metavar="S",
                    help="with --vision: stop the estimators S s after the start")
-    p.add_argument("--sigma-px", type=float, help="estimators' feature noise std in px (default 1)")
+    p.add_argument("--sigma-px", type=positive_float, help="estimators' feature noise std in px (default 1)")
     p.add_argument("--json", action="store_true", help="print diagnosis.json to stdout")
     p.set_defaults(func=run)
 
@@ -40,7 +43,10 @@ def run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.diagnose.bindings import ModelBinding
     from lbdu_gtsam.errors import DataError
     from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.io.out_dir import prepare_out_dir
 
+    inputs = tuple(args.data + (args.train or []) + ([args.model] if args.model else []))
+    prepare_out_dir(args.out, overwrite=args.overwrite, inputs=inputs)
     data = [load_sequence(p) for p in args.data]
     train = [load_sequence(p) for p in args.train] if args.train else None
     mode = args.mode or ("learned" if args.model else "raw")

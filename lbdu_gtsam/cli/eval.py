@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from lbdu_gtsam.cli.args import nonneg_float, positive_float
 from lbdu_gtsam.eval.align import ALIGNMENTS, ASSOCIATIONS
 
 
@@ -16,27 +17,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("gt", help="ground truth: ASL sequence folder, ASL csv, or TUM file")
     p.add_argument("--align", choices=ALIGNMENTS, default="se3",
                    help="Umeyama alignment of the estimate (default: se3)")
-    p.add_argument("--delta", type=float, default=1.0,
+    p.add_argument("--delta", type=positive_float, default=1.0,
                    help="RPE/ROE segment path length in m (default: 1.0)")
     p.add_argument("--assoc", choices=ASSOCIATIONS, default="nearest",
                    help="nearest: nearest stamps within --max-diff, as evo (default); "
                    "interp: ground truth interpolated at the estimate stamps")
-    p.add_argument("--max-diff", type=float, default=0.01,
+    p.add_argument("--max-diff", type=nonneg_float, default=0.01,
                    help="largest stamp difference for --assoc nearest, s (default: 0.01)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from lbdu_gtsam.errors import DataError
     from lbdu_gtsam.eval.metrics import evaluate
     from lbdu_gtsam.io.asl import load_groundtruth
     from lbdu_gtsam.io.tum import read_tum
 
-    if not args.delta > 0:
-        raise DataError("--delta", f"segment length must be > 0 m, got {args.delta}")
-    if not args.max_diff >= 0:
-        raise DataError("--max-diff", f"must be >= 0 s, got {args.max_diff}")
     est = read_tum(args.est)
     gt = load_groundtruth(args.gt)
     ev = evaluate(est, gt, align_method=args.align, delta_m=args.delta,

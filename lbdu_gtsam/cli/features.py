@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lbdu_gtsam.cli.args import fraction, nonneg_float, nonneg_int, positive_int
 from lbdu_gtsam.errors import DataError
 
 
@@ -14,10 +15,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     sim = fsub.add_parser("simulate", help="semi-synthetic tracks along a sequence's ground truth")
     sim.add_argument("--data", required=True, help="ASL sequence folder")
-    sim.add_argument("--seed", type=int, required=True, help="random seed (map, tracker, noise)")
-    sim.add_argument("--max-features", type=int, help="tracks kept per frame (default 150)")
-    sim.add_argument("--pixel-sigma", type=float, help="pixel noise std, px (default 1)")
-    sim.add_argument("--outlier-fraction", type=float,
+    sim.add_argument("--seed", type=nonneg_int, required=True, help="random seed (map, tracker, noise)")
+    sim.add_argument("--max-features", type=positive_int, help="tracks kept per frame (default 150)")
+    sim.add_argument("--pixel-sigma", type=nonneg_float, help="pixel noise std, px (default 1)")
+    sim.add_argument("--outlier-fraction", type=fraction,
                      help="fraction of tracks that are persistently wrong (default 0.02)")
     sim.set_defaults(func=_simulate)
 

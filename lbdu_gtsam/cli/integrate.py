@@ -48,5 +48,7 @@ def run(args: argparse.Namespace) -> int:
         ax.set_title(f"{seq.name}: open-loop orientation error")
         ax.legend()
         fig.tight_layout()
-        fig.savefig(args.plot, dpi=120)
+        from lbdu_gtsam.io.atomic import atomic_path
+        with atomic_path(args.plot) as tmp:
+            fig.savefig(tmp, dpi=120)
     return 0

@@ -6,6 +6,8 @@ import argparse
 
 import numpy as np
 
+from lbdu_gtsam.cli.args import nonneg_int, positive_float
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate IMU, ground truth and camera stamps "
@@ -13,8 +15,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder (new or empty)")
     p.add_argument("--preset", default="euroc-like", choices=["euroc-like", "tumvi-like"],
                    help="room, motion, IMU and camera (default: euroc-like)")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds (default: 60)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--duration", type=positive_float, default=60.0, help="seconds (default: 60)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="random seed (default: 0)")
     p.add_argument("--effect", action="append", default=[], metavar="NAME=VALUE",
                    help="plant an IMU effect (repeatable), e.g. gyro_scale=0.01, "
                    "imu_lever_arm=0.05,0,0.02; names in lbdu_gtsam.effects")

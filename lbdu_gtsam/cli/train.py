@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_int
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train bias ODE, uncertainty model and Linear baseline")
@@ -13,16 +15,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stages", default="gyro,accel,noise",
                    help="comma-separated, in order (default: gyro,accel,noise)")
     p.add_argument("--preset", default="cpu-quick", choices=["cpu-quick", "paper"])
-    p.add_argument("--out", required=True, help="run directory (model directory + checkpoint)")
+    p.add_argument("--out", required=True, help="run directory (model directory + checkpoint); "
+                   "new or empty unless --resume or --overwrite")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    add_overwrite(p)
     p.add_argument("--init", default=None, metavar="MODEL_DIR",
                    help="start from this model directory's bias ODE and Linear weights "
                         "(same split and preset), e.g. with --stages noise")
     p.add_argument("--ode-input", default="linear", choices=["linear", "raw"],
                    help="what the learned bias is subtracted from: the fitted Linear "
                         "calibration A u~ + c (default) or the raw samples (the paper)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--threads", type=positive_int, default=2, help="torch CPU threads (default 2)")
     p.set_defaults(func=run)
 
 
@@ -43,7 +47,9 @@ def find_split(data: Path, dataset: str, part: str) -> list[Path]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    from lbdu_gtsam.errors import DataError
     from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.io.out_dir import check_out_dir, prepare_out_dir
     from lbdu_gtsam.training.data import prepare
     from lbdu_gtsam.training.trainer import PRESETS, STAGES, train
 
@@ -52,6 +58,13 @@ def run(args: argparse.Namespace) -> int:
     bad = [s for s in stages if s not in STAGES]
     if bad:
         raise SystemExit(f"lbdu train: unknown stage(s) {bad}; choose from {list(STAGES)}")
+    if args.resume and args.overwrite:
+        raise DataError("--resume/--overwrite", "choose one: continue the run or start afresh")
+    if args.resume:
+        check_out_dir(Path(args.out))
+    else:
+        inputs = (Path(args.data),) + ((Path(args.init),) if args.init else ())
+        prepare_out_dir(args.out, overwrite=args.overwrite, inputs=inputs)
     seqs = [load_sequence(p) for p in find_split(Path(args.data), args.dataset, "train")]
     train([prepare(s) for s in seqs], args.out, stages=stages, preset=PRESETS[args.preset],
           noise=seqs[0].noise, dataset=args.dataset, seed=args.seed, resume=args.resume,

@@ -48,7 +48,8 @@ class ImuCalibration:
                 "gravity_mps2": self.gravity_mps2}
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_json(), indent=2))
+        from lbdu_gtsam.io.atomic import write_text
+        write_text(path, json.dumps(self.to_json(), indent=2))
 
     @classmethod
     def load(cls, path: str | Path) -> "ImuCalibration":

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from lbdu_gtsam.diagnose.pipeline import Diagnosis
+from lbdu_gtsam.io.atomic import atomic_path, write_text
 
 
 def _fmt_axes(row: dict) -> str:
@@ -157,7 +158,8 @@ def plots(d: Diagnosis, out: Path) -> list[str]:
         ax.legend()
         fig.tight_layout()
         name = f"residual_vs_{t.name}.png"
-        fig.savefig(out / name, dpi=100)
+        with atomic_path(out / name) as tmp:
+            fig.savefig(tmp, dpi=100)
         plt.close(fig)
         names.append(name)
     return names
@@ -167,7 +169,7 @@ def write(d: Diagnosis, out: str | Path) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     d.json["plots"] = plots(d, out)
-    (out / "diagnosis.json").write_text(json.dumps(d.json, indent=2))
+    write_text(out / "diagnosis.json", json.dumps(d.json, indent=2))
     d.calibration.save(out / "calibration.json")
-    (out / "report.md").write_text(markdown(d))
+    write_text(out / "report.md", markdown(d))
     return out

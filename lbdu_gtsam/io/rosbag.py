@@ -41,6 +41,7 @@ import numpy as np
 
 from lbdu_gtsam import se3, so3
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.io.atomic import atomic_path
 from lbdu_gtsam.types import (EUROC_NOISE, CameraCalib, GroundTruth, ImuNoise, ImuSamples, Sequence,
                               check_increasing)
 
@@ -443,13 +444,24 @@ class _MsgFactory:
 
 def write_bag(seq: Sequence, out: str | Path, fmt: str = "ros1") -> Path:
     """Write ``seq`` as a bag; ``fmt`` in ``ros1`` (a ``.bag`` file), ``ros2-sqlite3``,
-    ``ros2-mcap`` (a folder). ``out`` must not exist. Returns the written path."""
+    ``ros2-mcap`` (a folder). ``out`` must not exist. Returns the written path.
+
+    Written under a temporary name and renamed when complete: a failure (a full disk)
+    leaves no partial bag."""
     if fmt not in FORMATS:
         raise DataError("fmt", f"unknown bag format {fmt!r} (expected {', '.join(FORMATS)})")
     out = Path(out)
     if out.exists():
         raise DataError(out, "already exists (the bag writers do not overwrite)")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out) as tmp:
+        try:
+            _write_bag(seq, tmp, fmt)
+        except sqlite3.Error as e:  # the sqlite3 storage's full disk is not an OSError
+            raise DataError(out, f"cannot write ({e}); nothing was written") from None
+    return out
+
+
+def _write_bag(seq: Sequence, out: Path, fmt: str) -> None:
     f = _MsgFactory(ros1=fmt == "ros1")
     if fmt == "ros1":
         from rosbags.rosbag1 import Writer
@@ -469,7 +481,6 @@ def write_bag(seq: Sequence, out: str | Path, fmt: str = "ros1") -> Path:
             _write_gt(writer, conn, f, seq.gt)
         if seq.cam_t_ns is not None:
             _write_camera(writer, conn, f, seq)
-    return out
 
 
 def _write_gt(writer: Any, conn: Any, f: _MsgFactory, gt: GroundTruth) -> None:

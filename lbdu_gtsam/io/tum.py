@@ -8,6 +8,7 @@ import numpy as np
 
 from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.io.atomic import atomic_path
 from lbdu_gtsam.types import GroundTruth, check_increasing, decimal_seconds_to_ns
 
 
@@ -19,10 +20,8 @@ def _ns_to_str(t_ns: int) -> str:
 
 
 def write_tum(path: str | Path, t_ns: np.ndarray, p_WB: np.ndarray, q_WB_wxyz: np.ndarray) -> None:
-    """Write poses in TUM order (quaternion ``xyzw``), stamps exact to the ns."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
+    """Write poses in TUM order (quaternion ``xyzw``), stamps exact to the ns (atomically)."""
+    with atomic_path(path) as tmp, open(tmp, "w") as f:
         f.write("# timestamp[s] tx ty tz qx qy qz qw\n")
         for t, p, q in zip(t_ns, p_WB, q_WB_wxyz):
             f.write(f"{_ns_to_str(int(t))} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} "

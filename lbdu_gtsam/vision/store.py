@@ -24,16 +24,19 @@ _ARRAYS = ("frame_t_ns", "obs_frame", "obs_track", "uv_px", "xy_norm")
 
 def save_tracks(path: str | Path, tracks: FeatureTracks) -> None:
     """Write ``tracks`` to ``path``; the suffix (``.npz`` or ``.csv``) picks the format."""
+    from lbdu_gtsam.io.atomic import atomic_path
+
     path = Path(path)
-    if path.suffix == ".npz":
-        arrays = {name: getattr(tracks, name) for name in _ARRAYS}
-        if tracks.obs_outlier is not None:
-            arrays["obs_outlier"] = tracks.obs_outlier
-        np.savez_compressed(path, format=np.array(FORMAT), **arrays)
-    elif path.suffix == ".csv":
-        _save_csv(path, tracks)
-    else:
+    if path.suffix not in (".npz", ".csv"):
         raise DataError(path, "unknown track file type (expected .npz or .csv)")
+    with atomic_path(path) as tmp:
+        if path.suffix == ".npz":
+            arrays = {name: getattr(tracks, name) for name in _ARRAYS}
+            if tracks.obs_outlier is not None:
+                arrays["obs_outlier"] = tracks.obs_outlier
+            np.savez_compressed(tmp, format=np.array(FORMAT), **arrays)
+        else:
+            _save_csv(tmp, tracks)
 
 
 def load_tracks(path: str | Path) -> FeatureTracks:

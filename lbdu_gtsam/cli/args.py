@@ -1,0 +1,70 @@
+"""Argument types shared by the commands: argparse rejects a bad number with a one-line
+error (exit 2) before any work starts; NaN and inf are never accepted."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+def _number(text: str, cast: type) -> float | int:
+    try:
+        v = cast(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    """A finite float > 0 (durations, windows, lengths, noise levels)."""
+    v = _number(text, float)
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def nonneg_float(text: str) -> float:
+    """A finite float >= 0 (start times, tolerances)."""
+    v = _number(text, float)
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return v
+
+
+def fraction(text: str) -> float:
+    """A finite float in [0, 1]."""
+    v = _number(text, float)
+    if not 0 <= v <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}")
+    return v
+
+
+def probability(text: str) -> float:
+    """A finite float in (0, 1) (a test level)."""
+    v = _number(text, float)
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """An integer >= 1 (counts: workers, threads, repeats, windows)."""
+    v = _number(text, int)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return v
+
+
+def nonneg_int(text: str) -> int:
+    """An integer >= 0 (random seeds)."""
+    v = _number(text, int)
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return v
+
+
+def add_overwrite(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--overwrite", action="store_true",
+                   help="empty a non-empty --out first (default: refuse it, exit 2)")
