@@ -443,7 +443,7 @@ def write_report(run_dir: str | Path) -> list[Path]:
             figs = _figures_open_loop(rows) if name == "open-loop" else _figures_estimator(rows)
     paths = [tables] + [rows.dir / FIG_DIR / p.relative_to(staging) for p in figs]
     if rows.missing:
-        raise DataError(rows.missing[0], f"not found ({len(rows.missing)} finished cells "
+        raise DataError(min(rows.missing), f"not found ({len(rows.missing)} finished cells "
                         "lack their series.npz): tables.md rewritten, the figures drawn "
                         "without those cells and the figures that need them removed")
     return paths
