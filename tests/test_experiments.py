@@ -206,7 +206,10 @@ def test_outage_table_from_saved_metrics(tmp_path) -> None:
               "cells": [c.key for c in cells]}
     (tmp_path / "config.json").write_text(dumps(config))
     (tmp_path / "metrics.json").write_text(dumps({"cells": rows, "failed": []}))
-    write_report(tmp_path)
+    # No cell has its series.npz: the tables and the metrics-only figures are still
+    # written, and the report says what is missing.
+    with pytest.raises(DataError, match="series.npz: not found"):
+        write_report(tmp_path)
     md = (tmp_path / "tables.md").read_text()
 
     def expected(bias: str, d: float) -> float:

@@ -70,12 +70,15 @@ def _section(doc: dict, key: str, path: Path) -> dict:
     return c
 
 
-def _floats(value: Any, n: int | None, path: Path, field: str, what: str) -> np.ndarray:
+def _floats(value: Any, n: int | None, path: Path, field: str, what: str,
+            ndim: int | None = None) -> np.ndarray:
+    """``n`` finite numbers; with ``ndim``, in an array of that many dimensions (0: a scalar)."""
     try:
         a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an int beyond float range
         raise DataError(path, f"expected {what}, got {value!r}", field=field) from None
-    if (n is not None and a.size != n) or not np.all(np.isfinite(a)):
+    if ((n is not None and a.size != n) or (ndim is not None and a.ndim != ndim)
+            or not np.all(np.isfinite(a))):
         raise DataError(path, f"expected {what}, got {value!r}", field=field)
     return a
 
@@ -98,15 +101,15 @@ def _camera(doc: dict, path: Path, T_BC: np.ndarray, dist_key: str,
         raise DataError(path, f"camera_model {model!r} not supported (expected 'pinhole')",
                         field="camera_model")
     dm = _get(doc, "distortion_model", path, "'radial-tangential'/'radtan' or 'equidistant'")
-    if dm not in _DISTORTION:
+    if not isinstance(dm, str) or dm not in _DISTORTION:
         raise DataError(path, f"distortion_model {dm!r} not supported (expected "
                         "'radial-tangential'/'radtan' or 'equidistant')", field="distortion_model")
     intr = _floats(_get(doc, "intrinsics", path, "[fx, fy, cx, cy]"), 4, path, "intrinsics",
-                   "[fx, fy, cx, cy] in px")
+                   "[fx, fy, cx, cy] in px", ndim=1)
     dist = _floats(_get(doc, dist_key, path, "4 distortion coefficients"), 4, path, dist_key,
-                   "4 distortion coefficients")
+                   "4 distortion coefficients", ndim=1)
     res = _floats(_get(doc, "resolution", path, "[width, height]"), 2, path, "resolution",
-                  "[width, height] in px")
+                  "[width, height] in px", ndim=1)
     return CameraCalib(intr, _DISTORTION[dm], dist, (int(res[0]), int(res[1])), T_BC, rate_hz)
 
 
@@ -120,7 +123,8 @@ def read_asl_camera_yaml(path: str | Path, T_BI: np.ndarray | None = None) -> Ca
     T_BS = _matrix4(_get(doc, "T_BS", path, "the camera pose in the body frame"), path, "T_BS")
     T_IC = T_BS if T_BI is None else se3.inverse(T_BI) @ T_BS
     rate = doc.get("rate_hz")
-    rate = float(_floats(rate, 1, path, "rate_hz", "a rate in Hz")) if rate is not None else None
+    rate = (float(_floats(rate, 1, path, "rate_hz", "a rate in Hz", ndim=0))
+            if rate is not None else None)
     return _camera(doc, path, T_IC, "distortion_coefficients", rate)
 
 
@@ -136,7 +140,7 @@ def _noise(doc: dict, path: Path) -> ImuNoise:
     vals = {}
     for name, key in _NOISE_KEYS.items():
         v = _floats(_get(doc, key, path, "a noise density"), 1, path, key,
-                    "a positive noise density")
+                    "a positive noise density", ndim=0)
         if v <= 0:
             raise DataError(path, f"expected a positive noise density, got {float(v)}", field=key)
         vals[name] = float(v)

@@ -9,6 +9,7 @@ import numpy as np
 from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.io.atomic import atomic_path
+from lbdu_gtsam.io.csv_table import read_text
 from lbdu_gtsam.types import GroundTruth, check_increasing, decimal_seconds_to_ns
 
 
@@ -34,25 +35,24 @@ def read_tum(path: str | Path) -> GroundTruth:
     if not path.is_file():
         raise DataError(path, "file not found (expected a TUM trajectory: t x y z qx qy qz qw)")
     t_ns, rows, lines = [], [], []
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            line = line.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = line.replace(",", " ").split()
-            if len(parts) != 8:
-                raise DataError(path, f"expected 8 columns (t x y z qx qy qz qw), got {len(parts)}",
-                                line=lineno)
-            try:
-                t = decimal_seconds_to_ns(parts[0])
-                vals = [float(x) for x in parts[1:]]
-            except ValueError:
-                raise DataError(path, f"expected numbers, got {line[:80]!r}", line=lineno) from None
-            if not np.all(np.isfinite(vals)):
-                raise DataError(path, "NaN or inf value", line=lineno)
-            t_ns.append(t)
-            rows.append(vals)
-            lines.append(lineno)
+    for lineno, line in enumerate(read_text(path).splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 8:
+            raise DataError(path, f"expected 8 columns (t x y z qx qy qz qw), got {len(parts)}",
+                            line=lineno)
+        try:
+            t = decimal_seconds_to_ns(parts[0])
+            vals = [float(x) for x in parts[1:]]
+        except ValueError:
+            raise DataError(path, f"expected numbers, got {line[:80]!r}", line=lineno) from None
+        if not np.all(np.isfinite(vals)):
+            raise DataError(path, "NaN or inf value", line=lineno)
+        t_ns.append(t)
+        rows.append(vals)
+        lines.append(lineno)
     if not rows:
         raise DataError(path, "no poses (empty file)")
     t_ns = np.asarray(t_ns, dtype=np.int64)
