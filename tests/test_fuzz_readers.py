@@ -152,6 +152,7 @@ NAN_FIELD = [("field", 3, 2, "nan")]
 OVERFLOW = [("field", 2, 3, "1e400")]
 TRUNCATED = [("truncate", 0.5)]
 HUGE_INT = [("field", 5, 0, "10" + "0" * 400)]
+NOT_UTF8 = [("insert", 0.0, b"\x80")]              # a byte no text file has
 
 
 @FUZZ
@@ -162,6 +163,7 @@ HUGE_INT = [("field", 5, 0, "10" + "0" * 400)]
 @example(ops=OVERFLOW)
 @example(ops=TRUNCATED)
 @example(ops=HUGE_INT)
+@example(ops=NOT_UTF8)
 def test_imu_csv(real, ops):
     imu = loads_or_data_error(read_imu_csv, mutate(real["imu"], ops), "data.csv")
     if imu is not None:
@@ -174,6 +176,7 @@ def test_imu_csv(real, ops):
 @example(ops=NAN_FIELD)
 @example(ops=OVERFLOW)
 @example(ops=TRUNCATED)
+@example(ops=NOT_UTF8)
 @example(ops=[("field", 2, 4, "0"), ("field", 2, 5, "0"), ("field", 2, 6, "0"),
               ("field", 2, 7, "0")])                # a zero quaternion
 def test_groundtruth_csv(real, ops):
@@ -189,6 +192,7 @@ def test_groundtruth_csv(real, ops):
 @example(ops=TRUNCATED)
 @example(ops=[("field", 1, 0, "1403715274")])      # a repeated stamp
 @example(ops=[("field", 3, 0, "1e400")])
+@example(ops=NOT_UTF8)
 def test_tum(real, ops):
     tum = loads_or_data_error(read_tum, mutate(real["tum"], ops), "traj.tum")
     if tum is not None:
@@ -197,25 +201,29 @@ def test_tum(real, ops):
 
 YAML_SEEDS = [[("field", 16, 1, "1e400")], [("field", 17, 1, "[752]")], [("truncate", 0.3)],
               [("field", 9, 2, "10" + "0" * 400)], [("field", 19, 1, "[[1, 2], [3]]")],
-              [("field", 20, 1, "[radtan]")], [("field", 18, 1, "{}")]]
+              [("field", 20, 1, "[radtan]")], [("field", 18, 1, "{}")], NOT_UTF8]
 
 
-def _yaml_test(read, key: str, name: str):
+def _yaml_test(read, key: str, name: str, seeds: list):
     @FUZZ
     @given(ops=MUTATIONS)
     def test(real, ops):
         out = loads_or_data_error(read, mutate(real[key], ops), name)
         if out is not None:
             _finite(out if not isinstance(out, tuple) else out[0])
-    for seed in YAML_SEEDS:
+    for seed in YAML_SEEDS + seeds:
         test = example(ops=seed)(test)
     return test
 
 
-test_camera_sensor_yaml = _yaml_test(read_asl_camera_yaml, "cam_yaml", "sensor.yaml")
-test_imu_sensor_yaml = _yaml_test(read_asl_imu_yaml, "imu_yaml", "sensor.yaml")
-test_kalibr_camchain = _yaml_test(read_kalibr_camchain, "camchain", "camchain.yaml")
-test_kalibr_imu = _yaml_test(read_kalibr_imu, "imuchain", "imu.yaml")
+# Each file's own lines: its distortion model, a matrix row, intrinsics, a noise density.
+test_camera_sensor_yaml = _yaml_test(read_asl_camera_yaml, "cam_yaml", "sensor.yaml", [])
+test_imu_sensor_yaml = _yaml_test(read_asl_imu_yaml, "imu_yaml", "sensor.yaml", [])
+test_kalibr_camchain = _yaml_test(read_kalibr_camchain, "camchain", "camchain.yaml",
+                                  [[("field", 11, 1, "[radtan]")], [("field", 4, 2, "1e400")],
+                                   [("field", 12, 1, "10" + "0" * 400)]])
+test_kalibr_imu = _yaml_test(read_kalibr_imu, "imuchain", "imu.yaml",
+                             [[("field", 8, 1, "[752]")], [("field", 9, 1, "10" + "0" * 400)]])
 
 
 @pytest.fixture(scope="module")
@@ -239,6 +247,7 @@ def load_groundtruth_bytes(data: bytes):
 @given(ops=MUTATIONS, which=st.sampled_from(["est", "gt"]))
 @example(ops=[("delete", 5)] * 9, which="est")       # eval on a few poses
 @example(ops=NAN_FIELD, which="est")
+@example(ops=NOT_UTF8, which="est")
 @example(ops=TRUNCATED, which="gt")
 def test_lbdu_eval(eval_pair, ops, which):
     est, gt = eval_pair["est"], eval_pair["gt"]
