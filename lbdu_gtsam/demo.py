@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lbdu_gtsam.io.atomic import write_text
 from lbdu_gtsam.types import Sequence
 
 ESTIMATORS = ("msckf", "smoother")
@@ -149,7 +150,7 @@ def run_demo(out: Path, data: Path | None = None, quick: bool = False,
                              "top": diagnosis.json["ranked_effects"][:3],
                              "before_after": diagnosis.json["before_after_open_loop"]},
                "time_s": clock, "figures": [str(p.relative_to(out)) for p in figures]}
-    (out / "report.md").write_text(markdown(summary))
+    write_text(out / "report.md", markdown(summary))
     return summary
 
 

@@ -20,13 +20,14 @@ def save_model(model, path: str | Path, meta: dict | None = None) -> Path:
     """Write ``model`` (:class:`lbdu_gtsam.models.ImuModel`) to directory ``path``."""
     import torch
 
+    from lbdu_gtsam.io.atomic import atomic_path, write_text
+
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     doc = {"model": model.cfg.to_json(), "meta": meta or {}}
-    tmp = path / (WEIGHTS + ".tmp")
-    torch.save(model.state_dict(), tmp)
-    tmp.replace(path / WEIGHTS)  # atomic: an interrupted save never leaves half a file
-    (path / CONFIG).write_text(json.dumps(doc, indent=2) + "\n")
+    with atomic_path(path / WEIGHTS) as tmp:  # an interrupted save never leaves half a file
+        torch.save(model.state_dict(), tmp)
+    write_text(path / CONFIG, json.dumps(doc, indent=2) + "\n")
     return path
 
 
