@@ -46,7 +46,8 @@ TOKENS = ["nan", "NaN", "inf", "-inf", "1e300", "-1e300", "1e400", "1e-400", "1e
           "%YAML:1.0", "\x00", "\ufeff", "é"]
 
 MUTATION = st.one_of(
-    st.tuples(st.just("field"), st.integers(0, 10 ** 6), st.integers(0, 40), st.sampled_from(TOKENS)),
+    st.tuples(st.just("field"), st.integers(0, 10 ** 6), st.integers(0, 40),
+              st.sampled_from(TOKENS)),
     st.tuples(st.just("delete"), st.integers(0, 10 ** 6)),
     st.tuples(st.just("duplicate"), st.integers(0, 10 ** 6)),
     st.tuples(st.just("swap"), st.integers(0, 10 ** 6), st.integers(0, 10 ** 6)),

@@ -23,7 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--window", type=positive_float, default=1.0, help="trace window, s (default 1)")
     p.add_argument("--segment", type=positive_float, default=20.0,
                    help="bias nuisance segment, s (default 20)")
-    p.add_argument("--alpha", type=probability, default=0.01, help="family-wise level (default 0.01)")
+    p.add_argument("--alpha", type=probability, default=0.01,
+                   help="family-wise level (default 0.01)")
     p.add_argument("--vision", help="also run the estimators with these tracks, test their "
                    "innovations and, with a fix, compare their APE/RPE before and after it on "
                    "the held-out data: simulate | tracks:FILE | klt (one --data sequence for a "
@@ -33,7 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the synthetic tracks")
     p.add_argument("--duration", type=positive_float, metavar="S",
                    help="with --vision: stop the estimators S s after the start")
-    p.add_argument("--sigma-px", type=positive_float, help="estimators' feature noise std in px (default 1)")
+    p.add_argument("--sigma-px", type=positive_float,
+                   help="estimators' feature noise std in px (default 1)")
     p.add_argument("--json", action="store_true", help="print diagnosis.json to stdout")
     p.set_defaults(func=run)
 

@@ -18,10 +18,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "IMU modes and repeats. Writes config.json, cells/<key>/ (each run's "
                        "trajectory.tum, metrics.json, cov_diag.npy, timing.json, series.npz), "
                        "metrics.json, tables.md and figures/*.png|pdf into --out. A rerun into "
-                       "the same --out skips finished cells (resume); a non-empty --out that is not an "
-                       "experiment's is refused unless --overwrite, which empties it and starts "
-                       "afresh. The run holds a lock on --out: a second run into the same folder "
-                       "fails at once.\n\nexperiments:\n" + names)
+                       "the same --out skips finished cells (resume); a non-empty --out that is "
+                       "not an experiment's is refused unless --overwrite, which empties it and "
+                       "starts afresh. The run holds a lock on --out: a second run into the same "
+                       "folder fails at once.\n\nexperiments:\n" + names)
     p.add_argument("name", choices=sorted(EXPERIMENTS))
     p.add_argument("--data", required=True, type=Path,
                    help="root holding euroc/ and/or tumvi/, or one sequence folder")
@@ -36,7 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "msckf,smoother; filter-vs-smoother adds batch)")
     p.add_argument("--sequences", help="comma-separated sequence names (short names like "
                    "MH_04 or room2 work); default: the experiment's test sequences")
-    p.add_argument("--duration", type=positive_float, metavar="S", help="stop each run S s after its start")
+    p.add_argument("--duration", type=positive_float, metavar="S",
+                   help="stop each run S s after its start")
     p.add_argument("--outage-start", type=nonneg_float, default=OUTAGE_START_S, metavar="S",
                    help=f"outage start, s from the sequence start (default {OUTAGE_START_S:g})")
     p.add_argument("--executor", default="local", choices=["local", "ray"],

@@ -15,8 +15,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     sim = fsub.add_parser("simulate", help="semi-synthetic tracks along a sequence's ground truth")
     sim.add_argument("--data", required=True, help="ASL sequence folder")
-    sim.add_argument("--seed", type=nonneg_int, required=True, help="random seed (map, tracker, noise)")
-    sim.add_argument("--max-features", type=positive_int, help="tracks kept per frame (default 150)")
+    sim.add_argument("--seed", type=nonneg_int, required=True,
+                     help="random seed (map, tracker, noise)")
+    sim.add_argument("--max-features", type=positive_int,
+                     help="tracks kept per frame (default 150)")
     sim.add_argument("--pixel-sigma", type=nonneg_float, help="pixel noise std, px (default 1)")
     sim.add_argument("--outlier-fraction", type=fraction,
                      help="fraction of tracks that are persistently wrong (default 0.02)")

@@ -13,8 +13,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("run", help="run an estimator (filter, smoother) on a sequence",
                        description="Build one estimation problem and run an estimator on it. "
-                       "Writes trajectory.tum, metrics.json, cov_diag.npy, timing.json, run.json into "
-                       "--out, which must be new or empty unless --overwrite.")
+                       "Writes trajectory.tum, metrics.json, cov_diag.npy, timing.json, run.json "
+                       "into --out, which must be new or empty unless --overwrite.")
     p.add_argument("--estimator", default="msckf", choices=sorted(ESTIMATORS))
     p.add_argument("--data", required=True, type=Path, help="ASL sequence folder")
     p.add_argument("--model", type=Path, help="model directory from `lbdu train` "
