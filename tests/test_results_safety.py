@@ -84,6 +84,34 @@ def test_overwrite_never_empties_a_folder_holding_the_input(sim_dir, capsys):
     assert tree(sim_dir) == before
 
 
+@pytest.mark.parametrize("argv", [
+    ["diagnose", "--data", "SEQ"],
+    ["demo"],
+    ["train", "--data", "SEQ", "--dataset", "euroc"],
+], ids=["diagnose", "demo", "train"])
+def test_other_result_folders_are_refused_when_not_empty(argv, sim_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.md").write_text("an earlier result")
+    argv = [str(sim_dir) if a == "SEQ" else a for a in argv] + ["--out", str(out)]
+    assert main(argv) == 2
+    one_line_error(capsys, str(out), "not empty", "--overwrite")
+    assert (out / "report.md").read_text() == "an earlier result"
+
+
+def test_train_resume_keeps_the_folder_and_excludes_overwrite(sim_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "checkpoint.pt").write_bytes(b"earlier")
+    base = ["train", "--data", str(sim_dir), "--dataset", "euroc", "--out", str(out)]
+    assert main(base + ["--resume", "--overwrite"]) == 2
+    one_line_error(capsys, "choose one")
+    # --resume goes on to the data (here no EuRoC train split: a clean error), folder intact.
+    assert main(base + ["--resume"]) == 2
+    one_line_error(capsys, "split needs")
+    assert (out / "checkpoint.pt").read_bytes() == b"earlier"
+
+
 # --- lbdu experiment: lock and resume ------------------------------------------------------
 
 def test_a_second_experiment_on_a_locked_out_fails_at_once(sim_dir, tmp_path, capsys):
