@@ -82,6 +82,14 @@ def test_overwrite_never_empties_a_folder_holding_the_input(sim_dir, capsys):
                  "--overwrite"]) == 2
     one_line_error(capsys, "refusing")
     assert tree(sim_dir) == before
+    # Nor one holding the track file the run reads.
+    out = sim_dir.parent / "run_with_tracks"
+    out.mkdir()
+    (out / "tracks.npz").write_bytes(b"tracks")
+    assert main(["run", "--data", str(sim_dir), "--vision", f"tracks:{out / 'tracks.npz'}",
+                 "--out", str(out), "--overwrite"]) == 2
+    one_line_error(capsys, "refusing")
+    assert (out / "tracks.npz").read_bytes() == b"tracks"
 
 
 @pytest.mark.parametrize("argv", [

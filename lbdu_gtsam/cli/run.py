@@ -48,7 +48,9 @@ def main(args: argparse.Namespace) -> int:
                     noise=args.noise, vision=args.vision, outage=args.outage,
                     distortion=args.distortion, seed=args.seed, init=args.init,
                     duration_s=args.duration, options=options)
-    prepare_out_dir(args.out, overwrite=args.overwrite, inputs=(args.data,))
+    tracks = args.vision[len("tracks:"):] if args.vision.startswith("tracks:") else None
+    inputs = tuple(Path(p) for p in (args.data, args.model, tracks) if p is not None)
+    prepare_out_dir(args.out, overwrite=args.overwrite, inputs=inputs)
     result, metrics = run(cfg, args.out)
     line = f"{len(result.t_ns)} estimates -> {args.out}"
     if "ape_m" in metrics:
