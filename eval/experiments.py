@@ -29,6 +29,7 @@ from lbdu_gtsam.eval.labels import LEARNED_LEARNED, RAW_FIXED, short_name
 
 if TYPE_CHECKING:
     from lbdu_gtsam.options import EstimatorOptions
+from lbdu_gtsam.io.atomic import atomic_path, write_text
 
 ABLATION_MODES = (RAW_FIXED, ("learned", "fixed"), ("raw", "learned"), LEARNED_LEARNED)
 OPENLOOP_MODES = ("raw", "raw-static", "linear", "learned")
@@ -268,7 +269,7 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
               "git": git_state(Path(__file__).resolve().parent), "versions": _versions(),
               "command": argv if argv is not None else ["python", *sys.argv],
               "cells": [c.key for c in cells]}
-    (out / "config.json").write_text(dumps(config) + "\n")
+    write_text(out / "config.json", dumps(config) + "\n")
     ctx = {"sequences": seqs, "models": models, "duration_s": duration_s,
            "options": changed}
     res = run_cells(exp.cell, cells, out, ctx, executor=executor, workers=workers,
@@ -289,7 +290,8 @@ def _check_resume(out: Path, settings: dict) -> None:
     differ = [k for k, v in settings.items() if json.loads(dumps(v)) != old.get(k)]
     if differ:
         raise DataError(path, f"this run directory was made with other settings "
-                        f"({', '.join(differ)}); use a new --out", field=differ[0])
+                        f"({', '.join(differ)}); use a new --out, or --overwrite to start afresh",
+                        field=differ[0])
 
 
 def write_metrics(out: Path, cells: list[Cell], res: SweepResult) -> Path:
@@ -299,7 +301,7 @@ def write_metrics(out: Path, cells: list[Cell], res: SweepResult) -> Path:
     failed = [{"cell": c.to_json(), "error": res.failed[c.key].strip().splitlines()[-1],
                "traceback": res.failed[c.key]} for c in cells if c.key in res.failed]
     path = out / "metrics.json"
-    path.write_text(dumps({"cells": rows, "failed": failed}) + "\n")
+    write_text(path, dumps({"cells": rows, "failed": failed}) + "\n")
     return path
 
 
@@ -312,5 +314,16 @@ def write_report(run_dir: str | Path) -> list[Path]:
         raise DataError(rows.dir / "config.json", f"unknown experiment {name!r}", field="experiment")
     exp = EXPERIMENTS[name]
     tables = rows.dir / "tables.md"
-    tables.write_text(report.tables_markdown(rows, exp.tables(rows)))
-    return [tables, *(exp.figures(rows) if rows.rows else [])]
+    write_text(tables, report.tables_markdown(rows, exp.tables(rows)))
+    # The figures are drawn into a new folder that replaces the old one whole: a figure
+    # that cannot be redrawn is gone, never left stale; a failure keeps the old folder.
+    with atomic_path(rows.dir / report.FIG_DIR) as staging:
+        staging.mkdir()
+        rows.fig_dir = staging
+        figs = exp.figures(rows) if rows.rows else []
+    paths = [tables] + [rows.dir / report.FIG_DIR / p.relative_to(staging) for p in figs]
+    if rows.missing:
+        raise DataError(min(rows.missing), f"not found ({len(rows.missing)} finished cells "
+                        "lack their series.npz): tables.md rewritten, the figures drawn "
+                        "without those cells and the figures that need them removed")
+    return paths

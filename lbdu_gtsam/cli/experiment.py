@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lbdu_gtsam.cli.args import add_overwrite, nonneg_float, positive_float, positive_int
+
 # Each flag's place in the config file (lbdu_gtsam.config.ExperimentFile); a flag given wins.
 FLAG_KEYS = {"name": "experiment", "data": "data", "model": "imu.models",
              "repeats": "grid.repeats", "duration": "grid.duration_s",
@@ -23,8 +25,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "IMU modes and repeats. Writes config.json, cells/<key>/ (each run's "
                        "trajectory.tum, metrics.json, cov_diag.npy, timing.json, series.npz), "
                        "metrics.json, tables.md and figures/*.png|pdf into --out. A rerun into "
-                       "the same --out skips finished cells. Settings come from the defaults, "
-                       "then --config, then the flags given.\n\nexperiments:\n" + names)
+                       "the same --out skips finished cells (resume); a non-empty --out that is "
+                       "not an experiment's is refused unless --overwrite, which empties it and "
+                       "starts afresh. The run holds a lock on --out: a second run into the same "
+                       "folder fails at once. Settings come from the defaults, then --config, "
+                       "then the flags given.\n\nexperiments:\n" + names)
     p.add_argument("name", nargs="?", choices=sorted(EXPERIMENTS),
                    help="the experiment (or experiment: in --config)")
     p.add_argument("--config", type=Path, metavar="YAML",
@@ -35,19 +40,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="model directory from `lbdu train`, for every dataset or, as "
                    "euroc=DIR / tumvi=DIR, for one (repeatable)")
     p.add_argument("--out", required=True, type=Path, help="run directory")
-    p.add_argument("--repeats", type=int,
+    add_overwrite(p)
+    p.add_argument("--repeats", type=positive_int,
                    help="repeats (seeds of the semi-synthetic vision; default 3)")
     p.add_argument("--estimators", help="comma-separated (default: the experiment's, "
                    "msckf,smoother; filter-vs-smoother adds batch)")
     p.add_argument("--sequences", help="comma-separated sequence names (short names like "
                    "MH_04 or room2 work); default: the experiment's test sequences")
-    p.add_argument("--duration", type=float, metavar="S", help="stop each run S s after its start")
-    p.add_argument("--outage-start", type=float, metavar="S",
+    p.add_argument("--duration", type=positive_float, metavar="S",
+                   help="stop each run S s after its start")
+    p.add_argument("--outage-start", type=nonneg_float, metavar="S",
                    help=f"outage start, s from the sequence start (default {OUTAGE_START_S:g})")
     p.add_argument("--executor", choices=Executor.values(),
                    help="local process pool (default) or Ray")
     p.add_argument("--ray-address", help="Ray cluster to join (default: start a local one)")
-    p.add_argument("--workers", type=int, help="parallel cells (default: the CPU count)")
+    p.add_argument("--workers", type=positive_int, help="parallel cells (default: all CPUs)")
     p.set_defaults(func=main)
 
 
@@ -68,13 +75,25 @@ def _command(args: argparse.Namespace) -> list[str]:
 
 
 def main(args: argparse.Namespace) -> int:
+    from lbdu_gtsam.io.out_dir import check_out_dir, locked
+
+    check_out_dir(args.out)
+    with locked(args.out, "experiment"):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.config import load_experiment_file
     from lbdu_gtsam.eval.experiments import parse_models, run_experiment
+    from lbdu_gtsam.io.out_dir import prepare_out_dir
 
     flags = {key: getattr(args, name) for name, key in FLAG_KEYS.items()}
     flags.update({"grid.estimators": _csv(args.estimators), "grid.sequences": _csv(args.sequences)})
     ef = load_experiment_file(args.config, flags)
     grid, ex = ef.grid, ef.executor
+    # An experiment's own folder resumes; any other non-empty folder needs --overwrite.
+    if args.overwrite or not (args.out / "config.json").is_file():
+        prepare_out_dir(args.out, overwrite=args.overwrite, inputs=(ef.data,))
     res = run_experiment(ef.experiment, ef.data, args.out,
                          models=parse_models(list(ef.imu.models)), repeats=grid.repeats,
                          estimators=list(grid.estimators) if grid.estimators else None,

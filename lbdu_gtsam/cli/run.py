@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_float, positive_int
+
 # Each flag's place in the config file (lbdu_gtsam.config.RunFile); a flag given wins.
 FLAG_KEYS = {"data": "data", "estimator": "estimator", "model": "imu.model", "bias": "imu.bias",
              "noise": "imu.noise", "vision": "vision.source", "seed": "vision.seed",
@@ -32,7 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description="Build one estimation problem and run an estimator on it. "
                        "Writes trajectory.tum, metrics.json, cov_diag.npy, timing.json, run.json "
                        "and config.yaml (the resolved config: --config it to repeat the run). "
-                       "Settings come from the defaults, then --config, then the flags given.")
+                       "Settings come from the defaults, then --config, then the flags given. "
+                       "--out must be new or empty unless --overwrite.")
     p.add_argument("--config", type=Path, metavar="YAML",
                    help="run config file (see --print-config); flags given override it")
     p.add_argument("--print-config", action=_PrintConfig, nargs=0,
@@ -50,22 +53,27 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="simulate (default) | tracks:FILE (saved tracks or EqVIO csv) | klt | none")
     p.add_argument("--outage", metavar="S:D", help="drop all features from S s for D s")
     p.add_argument("--distortion", choices=Distortion.values(), help="the paper's pixel-shift ramp")
-    p.add_argument("--seed", type=int, help="seed of the synthetic tracks (default 0)")
+    p.add_argument("--seed", type=nonneg_int, help="seed of the synthetic tracks (default 0)")
     p.add_argument("--init", choices=InitMode.values(),
                    help="initial state from ground truth (default) or a static alignment")
-    p.add_argument("--duration", type=float, metavar="S", help="stop S s after the start")
-    p.add_argument("--sigma-px", type=float, help="feature noise std in px (default 1)")
-    p.add_argument("--window", type=int, help="MSCKF clone window (default 10)")
-    p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--duration", type=positive_float, metavar="S", help="stop S s after the start")
+    p.add_argument("--sigma-px", type=positive_float, help="feature noise std in px (default 1)")
+    p.add_argument("--window", type=positive_int, help="MSCKF clone window (default 10)")
+    p.add_argument("--out", required=True, type=Path, help="output folder (new or empty)")
+    add_overwrite(p)
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     from lbdu_gtsam.config import load_run_file, to_run_config
+    from lbdu_gtsam.io.out_dir import prepare_out_dir
     from lbdu_gtsam.runner import run
 
     flags = {key: getattr(args, name) for name, key in FLAG_KEYS.items()}
     cfg = to_run_config(load_run_file(args.config, flags))
+    tracks = cfg.vision[len("tracks:"):] if cfg.vision.startswith("tracks:") else None
+    inputs = tuple(Path(p) for p in (cfg.data, cfg.model, tracks) if p is not None)
+    prepare_out_dir(args.out, overwrite=args.overwrite, inputs=inputs)
     result, metrics = run(cfg, args.out)
     line = f"{len(result.t_ns)} estimates -> {args.out}"
     if "ape_m" in metrics:
