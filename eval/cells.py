@@ -22,6 +22,7 @@ cross-correlations between axes: an approximation of the full-block NEES
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,9 @@ from lbdu_gtsam.types import Sequence, seconds
 SERIES = "series.npz"
 RECOVERY_WINDOW_S = 10.0   # recovery RPE: segments starting in the first 10 s after the outage
 RECOVERY_DT_S = 1.0        # ... each 1 s long (the paper's Fig. outage (b))
+# What a diverged cell reports as NaN (the keys the report's tables read).
+ERROR_METRICS = ("ape_m", "aoe_deg", "rpe_m", "roe_deg", "recovery_rpe_m", "nees_pos_mean",
+                 "nees_rot_mean")
 
 
 def nees_diag(err: np.ndarray, var: np.ndarray) -> np.ndarray:
@@ -161,6 +165,8 @@ def run_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
                     duration_s=ctx.get("duration_s"),
                     options=from_mapping(EstimatorOptions, ctx.get("options")))
     result, metrics = run(cfg, cell_dir, seq)
+    if metrics.get("diverged"):
+        return diverged_cell(metrics, seq.dataset)
     if "ape_m" not in metrics:
         raise ValueError(f"no metrics for {cell.key}: {metrics.get('note')}")
     series = cell_series(seq, result.t_ns, result.p_WB, result.q_WB_wxyz, result.b,
@@ -172,6 +178,16 @@ def run_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
         out["recovery_rpe_m"] = recovery_rpe(series, outage)
     timing = json.loads((cell_dir / "timing.json").read_text())
     out["timing"] = {k: timing.get(k) for k in ("realtime_factor", "estimator_s", "span_s")}
+    return out
+
+
+def diverged_cell(metrics: dict, dataset: str) -> dict:
+    """A diverged run's cell (:mod:`lbdu_gtsam.health`): every error metric NaN, so the
+    tables count it as a diverged repeat ``(k/n finite)`` and never average its
+    plausible-looking APE in; what was measured stays under ``as_measured``."""
+    out = {k: v for k, v in metrics.items() if not k.startswith("align_")}
+    out["as_measured"] = {k: metrics.get(k) for k in ERROR_METRICS}
+    out.update({k: math.nan for k in ERROR_METRICS}, dataset=dataset)
     return out
 
 

@@ -46,6 +46,13 @@ class EstimatorName(Choice):
     BATCH = "batch"
 
 
+class ImuGapMode(Choice):
+    """``--imu-gaps``: 'error' stops at an IMU gap, 'bridge' goes on across it
+    (:mod:`lbdu_gtsam.imu_gaps`)."""
+    ERROR = "error"
+    BRIDGE = "bridge"
+
+
 class BiasMode(Choice):
     """'raw': random-walk bias (f = 0); 'learned': the learned bias ODE."""
     RAW = "raw"

@@ -5,7 +5,7 @@ A run file (:class:`RunFile`, ``lbdu run --print-config`` writes the defaults)::
 
     data: V2_02_medium        # ASL sequence folder
     estimator: msckf          # msckf | smoother | batch
-    imu: {model: null, bias: raw, noise: fixed}
+    imu: {model: null, bias: raw, noise: fixed, max_gap_s: null, gaps: error}
     vision: {source: simulate, seed: 0}
     protocols: {outage: null, distortion: null}
     init: {mode: gt, start_ns: null}
@@ -41,7 +41,8 @@ from pathlib import Path
 
 import yaml
 
-from lbdu_gtsam.choices import BiasMode, Distortion, EstimatorName, Executor, InitMode, NoiseMode
+from lbdu_gtsam.choices import (BiasMode, Distortion, EstimatorName, Executor, ImuGapMode,
+                                InitMode, NoiseMode)
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval.experiments import OUTAGE_START_S
 from lbdu_gtsam.options import EstimatorOptions, from_mapping, to_mapping
@@ -49,11 +50,14 @@ from lbdu_gtsam.options import EstimatorOptions, from_mapping, to_mapping
 
 @dataclass(frozen=True)
 class ImuSection:
-    """``model``: a model directory from ``lbdu train`` (needed unless raw + fixed)."""
+    """``model``: a model directory from ``lbdu train`` (needed unless raw + fixed);
+    ``max_gap_s``, ``gaps``: ``--max-imu-gap``, ``--imu-gaps`` (:mod:`lbdu_gtsam.imu_gaps`)."""
 
     model: Path | None = None
     bias: BiasMode = BiasMode.RAW
     noise: NoiseMode = NoiseMode.FIXED
+    max_gap_s: float | None = None
+    gaps: ImuGapMode = ImuGapMode.ERROR
 
 
 @dataclass(frozen=True)
@@ -158,7 +162,8 @@ def to_run_config(rf: RunFile):
     return RunConfig(data=rf.data, estimator=rf.estimator, model=rf.imu.model, bias=rf.imu.bias,
                      noise=rf.imu.noise, vision=rf.vision.source, outage=rf.protocols.outage,
                      distortion=rf.protocols.distortion, seed=rf.vision.seed, init=rf.init.mode,
-                     duration_s=rf.duration_s, options=rf.options, start_ns=rf.init.start_ns)
+                     duration_s=rf.duration_s, options=rf.options, start_ns=rf.init.start_ns,
+                     max_imu_gap_s=rf.imu.max_gap_s, imu_gaps=rf.imu.gaps)
 
 
 def run_file_of(cfg) -> RunFile:
@@ -169,7 +174,7 @@ def run_file_of(cfg) -> RunFile:
         vision = "tracks:" + str(Path(vision[len("tracks:"):]).resolve())
     model = Path(cfg.model).resolve() if cfg.model is not None else None
     return RunFile(data=Path(cfg.data).resolve(), estimator=str(cfg.estimator),
-                   imu=ImuSection(model, cfg.bias, cfg.noise),
+                   imu=ImuSection(model, cfg.bias, cfg.noise, cfg.max_imu_gap_s, cfg.imu_gaps),
                    vision=VisionSection(vision, cfg.seed),
                    protocols=ProtocolsSection(cfg.outage, cfg.distortion),
                    init=InitSection(cfg.init, cfg.start_ns), duration_s=cfg.duration_s,

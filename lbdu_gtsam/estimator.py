@@ -8,10 +8,12 @@ identical inputs and any comparison is one flag apart.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lbdu_gtsam.imu_gaps import ImuGap, ImuGapOptions, check_gaps
 from lbdu_gtsam.imu_model import BoundImuModel
 from lbdu_gtsam.types import Sequence
 from lbdu_gtsam.vision.tracks import FeatureTracks
@@ -50,6 +52,7 @@ class EstimationProblem:
     x0: InitialState
     options: "EstimatorOptions" = field(default_factory=default_options)
     end_ns: int | None = None
+    imu_gaps: ImuGapOptions = field(default_factory=ImuGapOptions)
 
     def camera(self, needed_by: str) -> "EstimatorCamera":
         """The camera of ``options.camera`` and the sequence calibration
@@ -60,6 +63,12 @@ class EstimationProblem:
     def stop_ns(self, last_ns: int) -> int:
         """``end_ns`` clipped to ``last_ns`` (the last IMU stamp)."""
         return last_ns if self.end_ns is None else min(last_ns, int(self.end_ns))
+
+    def bridged_gaps(self, end_ns: int) -> list[ImuGap]:
+        """The IMU gaps from the start to ``end_ns`` the estimator bridges; a
+        :class:`~lbdu_gtsam.errors.DataError` on the first unless ``imu_gaps`` bridges."""
+        return check_gaps(self.seq.imu.t_ns, self.seq.t0_ns, self.imu_gaps,
+                          (int(self.x0.t_ns), int(end_ns)))
 
 
 @dataclass
@@ -80,6 +89,41 @@ class Innovations:
     accepted: np.ndarray
 
 
+class DivergenceKind(str, Enum):
+    """Why an estimate is not to be trusted (``metrics.json`` ``diverged``)."""
+
+    NON_FINITE = "non_finite"        # NaN/inf in the state or its covariance
+    IMPLAUSIBLE = "implausible"      # beyond a physical bound (lbdu_gtsam.health)
+    COVARIANCE = "covariance"        # position std beyond a physical bound
+    RESET = "reset"                  # the smoother threw its window away and restarted
+    BATCH_FAILED = "batch_failed"    # LM failed: the batch returned its initial values
+    IMU_ONLY = "imu_only"            # too long without vision (lbdu_gtsam.health)
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """One reason a run is diverged: ``kind``, ``t_s`` (s from the sequence start,
+    None when it concerns the whole run) and ``what`` in words."""
+
+    kind: DivergenceKind
+    t_s: float | None
+    what: str
+
+    def __str__(self) -> str:
+        at = f" at {self.t_s:.2f} s" if self.t_s is not None else ""
+        return f"{self.kind.value}{at}: {self.what}"
+
+
+@dataclass(frozen=True)
+class Reset:
+    """A smoother window dropped and restarted at keyframe ``keyframe`` (``t_s`` s
+    from the sequence start) because of ``reason``."""
+
+    keyframe: int
+    t_s: float
+    reason: str
+
+
 @dataclass
 class EstimatorResult:
     """Estimates at camera/keyframe stamps.
@@ -89,6 +133,11 @@ class EstimatorResult:
     ``trajectories`` holds extra named outputs (e.g. the smoother's ``smoothed``)
     as ``(t_ns, p_WB, q_WB_wxyz)``. ``timing_s`` maps a stage name to seconds.
     ``innovations``: the visual innovation tests, where the estimator provides them.
+    ``resets``: the smoother's window resets (for the batch: those of the fixed-lag
+    run it started from); ``batch_failed``: why the batch returned its initial
+    values, or None; ``bridged_gaps``: the IMU gaps gone across (``--imu-gaps
+    bridge``); ``stopped``: set when the estimator stopped early because its state
+    became unusable (the estimates end there). ``diagnostics``: counters for people.
     """
 
     t_ns: np.ndarray
@@ -101,6 +150,10 @@ class EstimatorResult:
     timing_s: dict[str, float] = field(default_factory=dict)
     diagnostics: dict = field(default_factory=dict)
     innovations: Innovations | None = None
+    resets: list[Reset] = field(default_factory=list)
+    batch_failed: str | None = None
+    bridged_gaps: list[ImuGap] = field(default_factory=list)
+    stopped: Divergence | None = None
 
     def span_s(self, t0_ns: int) -> float:
         """Seconds from ``t0_ns`` (the initial state's stamp) to the last estimate; 0 if none."""

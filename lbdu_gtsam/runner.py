@@ -11,6 +11,12 @@ Outputs in the run folder: ``trajectory.tum`` (estimates at the camera stamps),
 ((M,6) estimated [b_g rad/s, b_a m/s^2] at the same stamps), ``timing.json``
 ``run.json`` (the resolved config, the sequence and what was chosen) and
 ``config.yaml`` (the same config as a ``--config`` file: :mod:`lbdu_gtsam.config`).
+
+``metrics.json`` also says whether the run diverged (:mod:`lbdu_gtsam.health`:
+``diverged``, ``divergence``, ``resets``, ``bridged_imu_gaps``, ``vision_end_s``,
+``imu_only_s``, ``imu_only_tail_s``); each divergence and warning also goes to
+stderr. A diverged run still writes every output; ``lbdu run`` then exits
+:data:`~lbdu_gtsam.health.DIVERGED_EXIT`.
 """
 
 from __future__ import annotations
@@ -19,15 +25,19 @@ import dataclasses
 import importlib
 import json
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from lbdu_gtsam.choices import BiasMode, Distortion, EstimatorName, InitMode, NoiseMode
+from lbdu_gtsam.choices import (BiasMode, Distortion, EstimatorName, ImuGapMode, InitMode,
+                                NoiseMode)
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, default_options
+from lbdu_gtsam.health import assess
+from lbdu_gtsam.imu_gaps import ImuGapOptions
 from lbdu_gtsam.types import Sequence
 
 if TYPE_CHECKING:   # the option structs import gtsam: not at ``lbdu --help``
@@ -60,11 +70,14 @@ class RunConfig:
     duration_s: float | None = None
     options: "EstimatorOptions" = field(default_factory=default_options)
     start_ns: int | None = None  # --init gt only: start at the first sample at or after this
+    max_imu_gap_s: float | None = None  # None: IMU_GAP_PERIODS x the median interval
+    imu_gaps: ImuGapMode = ImuGapMode.ERROR
 
     def __post_init__(self) -> None:
         self.bias = BiasMode.parse(self.bias, "--bias")
         self.noise = NoiseMode.parse(self.noise, "--noise")
         self.init = InitMode.parse(self.init, "--init")
+        self.imu_gaps = ImuGapMode.parse(self.imu_gaps, "--imu-gaps")
         if self.distortion is not None:
             self.distortion = Distortion.parse(self.distortion, "--distortion")
         from lbdu_gtsam.options import EstimatorOptions
@@ -163,7 +176,8 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
         end_ns = end if end_ns is None else min(end, end_ns)
     notes.update(sequence=seq.name, dataset=seq.dataset, init=cfg.init, start_ns=x0.t_ns,
                  b0=x0.b.tolist())
-    return EstimationProblem(seq, model, tracks, x0, options, end_ns), notes
+    gaps = ImuGapOptions(cfg.max_imu_gap_s, cfg.imu_gaps)
+    return EstimationProblem(seq, model, tracks, x0, options, end_ns, gaps), notes
 
 
 def evaluate(seq: Sequence, result: EstimatorResult) -> dict:
@@ -181,8 +195,9 @@ def evaluate(seq: Sequence, result: EstimatorResult) -> dict:
         return eval_metrics(est, seq.gt).to_dict()
     except DataError as e:
         # A diverged run still gets its timing and diagnostics written; the metrics say why
-        # there are no numbers instead of the whole run failing.
-        return {"diverged": True, "note": str(e)}
+        # there are no numbers instead of the whole run failing (and health.assess why
+        # it diverged).
+        return {"note": str(e)}
 
 
 def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
@@ -200,6 +215,8 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     result = estimator(problem)
     t_run = time.perf_counter() - t1
     if len(result.t_ns) == 0:
+        if result.stopped is not None:
+            raise DataError(cfg.estimator, f"stopped before its first estimate: {result.stopped}")
         raise DataError(cfg.data, "the estimator produced no estimate (no camera stamp in the "
                         "span it ran over)")
     write_tum(out / "trajectory.tum", result.t_ns, result.p_WB, result.q_WB_wxyz)
@@ -209,6 +226,10 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     for name, (t, p, q) in result.trajectories.items():
         write_tum(out / f"trajectory_{name}.tum", t, p, q)
     metrics = evaluate(problem.seq, result)
+    health = assess(problem, result)
+    for line in health.warnings + [f"diverged: {d}" for d in health.divergences]:
+        warnings.warn(line, stacklevel=2)
+    metrics.update(health.to_json(result))
     span_s = result.span_s(problem.x0.t_ns)
     timing = dict(result.timing_s, build_s=t_build, estimator_s=t_run, span_s=span_s,
                   realtime_factor=span_s / t_run if t_run > 0 else None)

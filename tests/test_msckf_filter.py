@@ -13,7 +13,9 @@ from scipy.stats import binom, chi2
 
 import msckf_synth
 from lbdu_gtsam import so3
+from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, InitialState
+from lbdu_gtsam.imu_gaps import ImuGapMode, ImuGapOptions
 from lbdu_gtsam.imu_model import BoundImuModel, bind_raw, fixed_noise_psd
 from lbdu_gtsam.msckf import MsckfOptions, run_msckf
 from lbdu_gtsam.options import CameraOptions, EstimatorOptions, from_mapping
@@ -185,7 +187,9 @@ def _final_pos_err(s, res) -> float:
     return float(np.linalg.norm(_errors(s, res)[-1, 6:9]))
 
 
-def test_dropped_imu_samples_warn_and_do_not_diverge(nominal):
+def test_dropped_imu_samples_stop_the_run_or_are_bridged(nominal):
+    """Gaps in the IMU (up to 0.1 s here) stop the filter with a message naming the
+    first one; bridged (:mod:`lbdu_gtsam.imu_gaps`), the filter goes on across them."""
     s, err_nominal = nominal
     t = s.seq.imu.t_ns
     keep = np.ones(len(t), bool)
@@ -194,9 +198,16 @@ def test_dropped_imu_samples_warn_and_do_not_diverge(nominal):
     imu = ImuSamples(t[keep], s.seq.imu.gyro_radps[keep], s.seq.imu.accel_mps2[keep])
     seq = Sequence("gappy", s.seq.path, imu, s.seq.noise, s.seq.gt, s.seq.cam_t_ns, None,
                    s.seq.calib, "sim")
-    with pytest.warns(UserWarning, match="gap"):
-        res = run_msckf(EstimationProblem(seq, bind_raw(imu, seq.noise), s.tracks, _x0(s)))
-    assert len(res.t_ns) == s.tracks.num_frames
+    problem = EstimationProblem(seq, bind_raw(imu, seq.noise), s.tracks, _x0(s))
+    first_s = (t[299] - seq.t0_ns) * 1e-9
+    with pytest.raises(DataError, match=rf"3 gap\(s\).*the first, {first_s:.3f} s after the "
+                       rf"sequence start \(t_ns {t[299]}\), lasts 0\.105 s"):
+        run_msckf(problem)
+    problem.imu_gaps = ImuGapOptions(mode=ImuGapMode.BRIDGE)
+    res = run_msckf(problem)
+    assert [(g.t_ns, round(g.length_s, 3)) for g in res.bridged_gaps] == [
+        (t[299], 0.105), (t[899], 0.045), (t[1199], 0.1)]
+    assert len(res.t_ns) == s.tracks.num_frames and res.stopped is None
     assert _final_pos_err(s, res) < max(3 * err_nominal, 0.1)
 
 

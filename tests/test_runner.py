@@ -125,6 +125,6 @@ def test_a_diverged_run_still_writes_its_outputs(sim_dir, tmp_path, monkeypatch)
     monkeypatch.setitem(runner.ESTIMATORS, "diverging", f"{__name__}:_diverging")
     out = tmp_path / "run"
     _, metrics = runner.run(RunConfig(data=sim_dir, estimator="diverging", duration_s=4.0), out)
-    assert metrics["diverged"] is True and "non-finite pose" in metrics["note"]
+    assert metrics["diverged"] == "non_finite" and "non-finite pose" in metrics["note"]
     assert json.loads((out / "metrics.json").read_text()) == metrics
     assert (out / "timing.json").is_file() and (out / "run.json").is_file()

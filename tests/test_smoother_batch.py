@@ -117,8 +117,8 @@ def test_batch_returns_its_initial_values_when_lm_diverges(problem, monkeypatch)
     good = run_batch(short)
     monkeypatch.setattr(batch.gtsam, "LevenbergMarquardtOptimizer", DivergingLM)
     res = run_batch(short)
-    assert good.diagnostics["batch_failed"] is None
-    assert res.diagnostics["batch_failed"] == "estimate of keyframe 3: non-finite state"
+    assert good.batch_failed is None
+    assert res.batch_failed == "estimate of keyframe 3: non-finite state"
     assert res.diagnostics["final_error"] == res.diagnostics["initial_error"]
     assert np.isfinite(res.p_WB).all() and np.isfinite(res.v_WB).all()
     # The initial values: the IMU dead reckoning, which LM moved away from.

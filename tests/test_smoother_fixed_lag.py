@@ -61,7 +61,7 @@ def test_tracks_the_truth_on_perfect_data(perfect):
     imu = run_smoother(EstimationProblem(seq, model, None, gt_start(seq)))
     err = position_errors(seq, res.t_ns, res.p_WB)
     t_s, p_s, _ = res.trajectories["smoothed"]
-    assert res.diagnostics["resets"] == 0
+    assert len(res.resets) == 0
     assert err.max() < 5e-3
     assert position_errors(seq, t_s, p_s).max() < 5e-3
     assert position_errors(seq, imu.t_ns, imu.p_WB)[-1] > 2 * err[-1]
@@ -93,7 +93,7 @@ def test_learned_bias_ode_and_learned_noise_run(perfect):
     # The true bias is zero, a fixed point of the ODE: the estimate must stay at it.
     end_ns = int(seq.imu.t_ns[0] + 8e9)
     res = run_smoother(EstimationProblem(seq, model, tracks, gt_start(seq), SIGMA_005, end_ns))
-    assert res.diagnostics["imu_factor"] == "learned" and res.diagnostics["resets"] == 0
+    assert res.diagnostics["imu_factor"] == "learned" and len(res.resets) == 0
     assert res.t_ns[-1] == end_ns
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 1e-2
     assert np.abs(res.b).max() < 1e-2
@@ -112,7 +112,7 @@ def test_outage_error_grows_then_recovers(noisy):
     before = err[(kf_s > 6.0) & (kf_s < 8.0)].max()
     at_end_of_outage = err[np.argmin(np.abs(kf_s - 13.0))]
     after = err[kf_s > 17.0].max()
-    assert res.diagnostics["resets"] == 0
+    assert len(res.resets) == 0
     assert at_end_of_outage > 2 * before
     assert after < 0.5 * at_end_of_outage
 
@@ -145,8 +145,8 @@ def test_recovers_from_a_raising_estimate(perfect, monkeypatch):
     monkeypatch.setattr(fixed_lag.gtsam, "IncrementalFixedLagSmoother", FailingSmoother)
     res = run_smoother(EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks,
                                          gt_start(seq), SIGMA_005))
-    assert res.diagnostics["resets"] == 1
-    assert "mock: VariableIndex" in res.diagnostics["reset_reasons"][0]
+    assert len(res.resets) == 1
+    assert "mock: VariableIndex" in res.resets[0].reason
     assert len(res.t_ns) == res.diagnostics["keyframes"]
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
 
@@ -169,8 +169,8 @@ def run_with_injected_factors(perfect, make_factors, at: int = 40):
 
 
 def assert_one_reset_and_recovered(res, seq, reason: str) -> None:
-    assert res.diagnostics["resets"] == 1
-    assert reason in res.diagnostics["reset_reasons"][0]
+    assert len(res.resets) == 1
+    assert reason in res.resets[0].reason
     assert len(res.t_ns) == res.diagnostics["keyframes"]
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
 
@@ -242,8 +242,8 @@ def run_poisoned(perfect, monkeypatch, forever: bool):
 
 def test_resets_on_a_non_finite_estimate(perfect, monkeypatch):
     res, seq = run_poisoned(perfect, monkeypatch, forever=False)
-    assert res.diagnostics["resets"] == 1
-    assert "non-finite state" in res.diagnostics["reset_reasons"][0]
+    assert len(res.resets) == 1
+    assert "non-finite state" in res.resets[0].reason
     assert res.diagnostics["dead_reckoned_keyframes"] == []
     assert len(res.t_ns) == res.diagnostics["keyframes"] and all_finite(res)
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2
@@ -256,7 +256,7 @@ def test_dead_reckons_when_no_window_can_be_started(perfect, monkeypatch):
     # One estimate per update (no extra iterations), the first keyframe 0's: from
     # the 20th, keyframe 19's, none is good; each keyframe tries both restarts, then coasts.
     assert dead == list(range(19, K))
-    assert res.diagnostics["resets"] == 1 + 2 * len(dead)
+    assert len(res.resets) == 1 + 2 * len(dead)
     assert len(res.t_ns) == K and all_finite(res)
     assert position_errors(seq, res.t_ns[:19], res.p_WB[:19]).max() < 2e-2
     # Each coasted keyframe is the IMU dead reckoning of the one before, from the
@@ -294,7 +294,7 @@ def test_resets_on_an_implausible_estimate(perfect):
 
     vio.step = step_with_absurd_factor
     res = vio.run()
-    assert res.diagnostics["resets"] == 1
-    assert "speed" in res.diagnostics["reset_reasons"][0]
+    assert len(res.resets) == 1
+    assert "speed" in res.resets[0].reason
     assert np.linalg.norm(res.v_WB, axis=1).max() < 5.0 and all_finite(res)
     assert position_errors(seq, res.t_ns, res.p_WB).max() < 2e-2

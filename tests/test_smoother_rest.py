@@ -67,7 +67,7 @@ def test_rest_factors_stop_the_drift_at_rest(resting_start):
     # first of a run of them linked to the one before.
     assert d["rest_keyframes"] >= 0.8 * still[1:].sum()
     assert d["no_motion_factors"] == d["rest_keyframes"] - 1
-    assert d["resets"] == 0
+    assert len(runs["with"].resets) == 0
     # Over the rest, position and velocity errors fall to a fraction of the drift.
     assert err["with"][0][still].max() < 0.25 * err["without"][0][still].max()
     assert err["with"][1][still].max() < 0.25 * err["without"][1][still].max()

@@ -22,6 +22,7 @@ import numpy as np
 
 from lbdu_gtsam.choices import OpenLoopMode
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.imu_gaps import ImuGapOptions, check_gaps
 from lbdu_gtsam.imu_model import LearnedBiasDynamics, ode_measurements
 from lbdu_gtsam.training.data import STARTS_AT_REST, gt_at_imu, initial_bias
 from lbdu_gtsam.types import Sequence, seconds
@@ -54,8 +55,12 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
     return m.gyro_radps - b[:, :3], m.accel_mps2 - b[:, 3:]
 
 
-def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False) -> dict:
+def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False,
+              max_imu_gap_s: float | None = None) -> dict:
     """Integrate from the GT state at the first covered sample; errors against GT.
+
+    An IMU gap longer than ``max_imu_gap_s`` (:mod:`lbdu_gtsam.imu_gaps`; nothing
+    bridges one without vision) is a :class:`DataError` naming it.
 
     Returns ``t_s`` (M,) since that sample, ``aoe_deg`` (M,), summary ``mean``/``max``/``rms``
     (deg), and with ``full`` position/velocity error norms (m, m/s) and their summaries.
@@ -70,6 +75,8 @@ def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False) -
     if not ok.any():
         raise DataError(seq.path, "ground truth covers no IMU sample")
     k0 = int(np.argmax(ok))
+    check_gaps(seq.imu.t_ns, seq.t0_ns, ImuGapOptions(max_imu_gap_s),
+               (int(seq.imu.t_ns[k0]), int(seq.imu.t_ns[-1])), bridgeable=False)
     if full and not np.isfinite(v_gt[k0]).all():
         raise DataError(seq.path, "no ground-truth velocity at the start for --full")
     dt = np.diff(seconds(seq.imu.t_ns, seq.t0_ns))[k0:]

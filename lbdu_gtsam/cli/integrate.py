@@ -12,6 +12,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", help="model directory (needed by linear and learned)")
     p.add_argument("--mode", default="learned", choices=["raw", "raw-static", "linear", "learned"])
     p.add_argument("--full", action="store_true", help="also strapdown velocity and position")
+    p.add_argument("--max-imu-gap", type=float, metavar="S",
+                   help="a longer IMU sample interval stops with exit 2, s (default 5 x the "
+                   "median interval)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--plot", help="write AOE over time to this image file")
     p.set_defaults(func=run)
@@ -25,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     seq = load_sequence(args.data)
     model = load_model(args.model) if args.model else None
     w, a = corrected_imu(seq, args.mode, model)
-    res = open_loop(seq, w, a, full=args.full)
+    res = open_loop(seq, w, a, full=args.full, max_imu_gap_s=args.max_imu_gap)
     summary = {k: v for k, v in res.items() if not hasattr(v, "shape")}
     summary["mode"] = args.mode
     if args.json:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 # Each flag's place in the config file (lbdu_gtsam.config.RunFile); a flag given wins.
@@ -10,7 +11,8 @@ FLAG_KEYS = {"data": "data", "estimator": "estimator", "model": "imu.model", "bi
              "noise": "imu.noise", "vision": "vision.source", "seed": "vision.seed",
              "outage": "protocols.outage", "distortion": "protocols.distortion",
              "init": "init.mode", "duration": "duration_s",
-             "sigma_px": "options.camera.sigma_px", "window": "options.msckf.window"}
+             "sigma_px": "options.camera.sigma_px", "window": "options.msckf.window",
+             "max_imu_gap": "imu.max_gap_s", "imu_gaps": "imu.gaps"}
 
 
 class _PrintConfig(argparse.Action):
@@ -25,14 +27,17 @@ class _PrintConfig(argparse.Action):
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from lbdu_gtsam.choices import BiasMode, Distortion, InitMode, NoiseMode
+    from lbdu_gtsam.choices import BiasMode, Distortion, ImuGapMode, InitMode, NoiseMode
     from lbdu_gtsam.runner import ESTIMATORS
 
     p = sub.add_parser("run", help="run an estimator (filter, smoother) on a sequence",
                        description="Build one estimation problem and run an estimator on it. "
                        "Writes trajectory.tum, metrics.json, cov_diag.npy, timing.json, run.json "
                        "and config.yaml (the resolved config: --config it to repeat the run). "
-                       "Settings come from the defaults, then --config, then the flags given.")
+                       "Settings come from the defaults, then --config, then the flags given. "
+                       "Exit status: 0 done; 2 bad input (e.g. an IMU gap without --imu-gaps "
+                       "bridge); 3 the estimate diverged (outputs written, metrics.json "
+                       "'diverged' says why).")
     p.add_argument("--config", type=Path, metavar="YAML",
                    help="run config file (see --print-config); flags given override it")
     p.add_argument("--print-config", action=_PrintConfig, nargs=0,
@@ -56,12 +61,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="stop S s after the start")
     p.add_argument("--sigma-px", type=float, help="feature noise std in px (default 1)")
     p.add_argument("--window", type=int, help="MSCKF clone window (default 10)")
+    p.add_argument("--max-imu-gap", type=float, metavar="S",
+                   help="longest IMU sample interval that is not a gap, s (default 5 x the "
+                   "median interval: 25 ms at 200 Hz)")
+    p.add_argument("--imu-gaps", choices=ImuGapMode.values(),
+                   help="a longer gap stops the run (error, the default: exit 2) or is bridged "
+                   "(bridge: inflated IMU noise across it, recorded in metrics.json)")
     p.add_argument("--out", required=True, type=Path, help="output folder")
     p.set_defaults(func=main)
 
 
 def main(args: argparse.Namespace) -> int:
     from lbdu_gtsam.config import load_run_file, to_run_config
+    from lbdu_gtsam.health import DIVERGED_EXIT
     from lbdu_gtsam.runner import run
 
     flags = {key: getattr(args, name) for name, key in FLAG_KEYS.items()}
@@ -73,4 +85,9 @@ def main(args: argparse.Namespace) -> int:
     if "rpe_m" in metrics and metrics["rpe_m"] is not None:
         line += f", RPE {metrics['rpe_m']:.3f} m, ROE {metrics['roe_deg']:.2f} deg"
     print(line)
+    if metrics.get("diverged"):
+        # The outputs are written (to look at), but the numbers are not a result.
+        print(f"lbdu run: error: the estimate diverged ({'; '.join(metrics['divergence'])}); "
+              f"see {args.out / 'metrics.json'}", file=sys.stderr)
+        return DIVERGED_EXIT
     return 0

@@ -265,14 +265,13 @@ def run_estimators(problem, estimators: tuple[str, ...], alpha: float = 0.01,
                 entry["notes"]["covers"] = (
                     f"the final fixed-lag window only (last {fl.opts.lag_s:g} s; earlier "
                     "factors are marginalized and their errors are gone)")
-                entry["notes"]["resets"] = fl.diag["resets"]
+                entry["notes"]["resets"] = len(res.resets)
         else:
             res, graph, est = optimize_batch(problem)
             entry["factors"] = factor_statistics(factor_residuals(graph, est), alpha)
             entry["notes"]["covers"] = "the whole run's graph at the LM optimum"
-            if res.diagnostics["batch_failed"]:
-                entry["notes"]["covers"] = ("the initial values: LM failed ("
-                                            f"{res.diagnostics['batch_failed']})")
+            if res.batch_failed:
+                entry["notes"]["covers"] = f"the initial values: LM failed ({res.batch_failed})"
         entry["metrics"] = evaluate(problem.seq, res)
         entry["span_s"] = res.span_s(problem.x0.t_ns)
         out.append(entry)

@@ -24,10 +24,13 @@ import numpy as np
 
 from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, Innovations
+from lbdu_gtsam.estimator import (Divergence, DivergenceKind, EstimationProblem,
+                                  EstimatorResult, Innovations)
+from lbdu_gtsam.imu_gaps import ImuGap, bridge_psd
 from lbdu_gtsam.msckf import update as upd
 from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise, transition
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
+from lbdu_gtsam.types import seconds
 from lbdu_gtsam.vision.motion import RestOptions, at_rest
 from lbdu_gtsam.vision.rig import EstimatorCamera
 
@@ -39,8 +42,8 @@ class MsckfOptions:
     ``window`` clones (the paper's W=10); ``min_track_obs``
     observations needed to use a track; ``max_update_features`` caps the features of
     one update, longest tracks first (as OpenVINS' ``max_msckf_in_update``);
-    ``init_sigma`` initial std of ``[theta rad, v m/s, p m, b_g rad/s, b_a m/s^2]``; ``imu_gap_factor``: an IMU interval longer than this times the
-    median is reported as a gap (it is still integrated). Zero-velocity update:
+    ``init_sigma`` initial std of ``[theta rad, v m/s, p m, b_g rad/s, b_a m/s^2]``
+    (IMU gaps: ``problem.imu_gaps``, :mod:`lbdu_gtsam.imu_gaps`). Zero-velocity update:
     when the camera is at rest by ``problem.options.rest``
     (:class:`~lbdu_gtsam.vision.motion.RestOptions`, shared with the smoother), ``v = 0`` is applied with std
     ``rest.sigma_mps``; at rest the features have no parallax, so without it the
@@ -54,7 +57,6 @@ class MsckfOptions:
     max_update_features: int = 60
     chi2_gate: bool = True
     init_sigma: tuple[float, float, float, float, float] = (0.01, 0.05, 0.01, 0.01, 0.1)
-    imu_gap_factor: float = 2.5
     store_cov: bool = False
 
 
@@ -90,6 +92,12 @@ class _Propagator:
                             f"[{self.t[0]}, {self.t[-1]}]")
         self.k = int(np.searchsorted(self.t, self.now, side="right") - 1)
         self._cached: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.gap_k: set[int] = set()
+
+    def bridge(self, gaps: list[ImuGap]) -> None:
+        """Go across ``gaps`` (:mod:`lbdu_gtsam.imu_gaps`): held sample and bias, the
+        bridge's noise densities."""
+        self.gap_k = {g.k for g in gaps}
 
     @property
     def end_ns(self) -> int:
@@ -97,6 +105,8 @@ class _Propagator:
 
     def _bias_step(self, k: int, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``model.step`` for interval k from the current mean, recomputed after a correction."""
+        if k in self.gap_k:   # a bridged gap: the bias is held (no model step over it)
+            return b, np.zeros((6, 6))
         c = self._cached
         if c is None or c[0] != k or not np.array_equal(c[1], b):
             t0 = time.perf_counter()
@@ -133,14 +143,18 @@ class _Propagator:
         dR = so3.exp(w * h[:, None])
         R, v, p = integrate_nav(st.R_WB, st.v_WB, st.p_WB, w, a, h, dR)
         Phi = transition(R[:-1], w, a, np.asarray(Fs), h, dR)
-        Qd = process_noise(R[:-1], self.psd[ks_a], self.walk, h)
+        psd = self.psd[ks_a]
+        if self.gap_k:
+            gap = np.isin(ks_a, list(self.gap_k))
+            psd[gap] = bridge_psd(psd[gap])
+        Qd = process_noise(R[:-1], psd, self.walk, h)
         st.propagate_cov(Phi, Qd)
         st.R_WB, st.v_WB, st.p_WB, st.b = R[-1], v[-1], p[-1], np.asarray(b, dtype=float)
         self.timer.add("propagation", t0)
 
 
-def _check_imu(t_ns: np.ndarray, gyro: np.ndarray, acc: np.ndarray, gap_factor: float) -> int:
-    """Reject non-increasing stamps and non-finite samples; return the number of gaps."""
+def _check_imu(t_ns: np.ndarray, gyro: np.ndarray, acc: np.ndarray) -> None:
+    """Reject non-increasing stamps and non-finite samples (gaps: ``problem.imu_gaps``)."""
     dt = np.diff(t_ns)
     if np.any(dt <= 0):
         i = int(np.argmax(dt <= 0))
@@ -150,13 +164,6 @@ def _check_imu(t_ns: np.ndarray, gyro: np.ndarray, acc: np.ndarray, gap_factor: 
     if np.any(bad):
         raise DataError("IMU samples", f"{int(bad.sum())} samples with NaN/inf values, "
                         f"first at index {int(np.argmax(bad))}")
-    gaps = np.nonzero(dt > gap_factor * np.median(dt))[0]
-    if len(gaps):
-        worst = float(dt[gaps].max()) * 1e-9
-        warnings.warn(f"IMU stream has {len(gaps)} gap(s) (longest {worst:.3f} s, first at "
-                      f"{t_ns[gaps[0]]} ns): integrating across them with the held sample",
-                      stacklevel=3)
-    return len(gaps)
 
 
 def _frames(problem: EstimationProblem, start_ns: int, end_ns: int) -> list[tuple[int, int]]:
@@ -184,74 +191,135 @@ def _frames(problem: EstimationProblem, start_ns: int, end_ns: int) -> list[tupl
     return [(frames[t], t) for t in sorted(frames) if start_ns <= t <= end_ns]
 
 
-def run_msckf(problem: EstimationProblem) -> EstimatorResult:
-    """Run the MSCKF over ``problem``; estimates at each processed camera stamp."""
-    opts, rest = problem.options.msckf, problem.options.rest
-    x0 = problem.x0
-    cam = problem.camera("the MSCKF's feature updates") if problem.tracks is not None else None
-
-    imu = problem.model.imu
-    n_gaps = _check_imu(np.asarray(imu.t_ns, dtype=np.int64), imu.gyro_radps, imu.accel_mps2,
-                        opts.imu_gap_factor)
-    P0 = np.diag(np.repeat(np.square(opts.init_sigma), 3))
-    state = MsckfState(np.asarray(x0.R_WB, float), np.asarray(x0.v_WB, float),
-                       np.asarray(x0.p_WB, float), np.asarray(x0.b, float), P0)
-    timer = _Timer()
-    prop = _Propagator(problem, state, timer)
-
-    t_start = time.perf_counter()
-    # ``problem.end_ns``: stop there, e.g. for ``lbdu run --duration``.
-    frames = _frames(problem, prop.now, problem.stop_ns(prop.end_ns))
-    obs = (_Observations(problem.tracks, [fi for fi, _ in frames if fi >= 0], _whitener(cam),
-                         rest.frames) if cam is not None else None)
-    timer.add("update", t_start)
-    tests: list[tuple] = []   # per update: (t_ns, track ids, chi2, dof, accepted)
-    diag = {"imu_gaps": n_gaps, "nan_observations": 0, "duplicate_observations": 0,
-            "features_used": 0, "features_gated": 0, "features_untriangulated": 0,
-            "features_capped": 0,
+def _new_diagnostics() -> dict:
+    return {"nan_observations": 0, "duplicate_observations": 0, "features_used": 0,
+            "features_gated": 0, "features_untriangulated": 0, "features_capped": 0,
             "updates_failed": 0, "zero_velocity_updates": 0, "frames": 0}
-    out_t, out_R, out_p, out_v, out_b, out_cov, out_P = [], [], [], [], [], [], []
 
-    for fi, t_c in frames:
-        prop.to(t_c)
+
+class _Outputs:
+    """The estimates at the processed camera stamps, as they are produced."""
+
+    def __init__(self, store_cov: bool) -> None:
+        self.t: list[int] = []
+        self.R, self.p, self.v, self.b, self.cov, self.P = [], [], [], [], [], []
+        self.store_cov = store_cov
+
+    def add(self, t_c: int, state: MsckfState) -> None:
+        self.t.append(t_c)
+        self.R.append(state.R_WB.copy())
+        self.p.append(state.p_WB.copy())
+        self.v.append(state.v_WB.copy())
+        self.b.append(state.b.copy())
+        self.cov.append(np.diag(state.P)[:NB].copy())
+        if self.store_cov:
+            self.P.append(state.P[:NB, :NB].copy())
+
+    def result(self, **kw) -> EstimatorResult:
+        if not self.t:
+            warnings.warn("no camera stamp inside the IMU span: empty trajectory", stacklevel=3)
+        R = np.asarray(self.R).reshape(-1, 3, 3)
+        if self.store_cov:
+            kw["diagnostics"]["P_imu"] = np.asarray(self.P).reshape(-1, NB, NB)
+        return EstimatorResult(
+            t_ns=np.asarray(self.t, dtype=np.int64), p_WB=np.asarray(self.p).reshape(-1, 3),
+            q_WB_wxyz=so3.quat_from_matrix(R) if len(R) else np.zeros((0, 4)),
+            v_WB=np.asarray(self.v).reshape(-1, 3), b=np.asarray(self.b).reshape(-1, 6),
+            cov_diag=np.asarray(self.cov).reshape(-1, NB), **kw)
+
+
+def _non_finite(state: MsckfState, t_c: int, t0_ns: int, after: str) -> Divergence | None:
+    """A :class:`Divergence` when the mean or covariance holds NaN/inf (the filter stops:
+    nothing after it could be trusted, and the linear algebra would raise)."""
+    if all(np.isfinite(x).all() for x in (state.R_WB, state.v_WB, state.p_WB, state.b,
+                                          state.P, state.clone_p_WB)):
+        return None
+    return Divergence(DivergenceKind.NON_FINITE, float(seconds(t_c, t0_ns)),
+                      f"the MSCKF state became non-finite after {after} (t_ns {t_c})")
+
+
+class _Run:
+    """One pass of the filter over the frames of a problem."""
+
+    def __init__(self, problem: EstimationProblem) -> None:
+        self.problem = problem
+        self.opts = opts = problem.options.msckf
+        self.rest = problem.options.rest
+        self.cam = (problem.camera("the MSCKF's feature updates")
+                    if problem.tracks is not None else None)
+        imu = problem.model.imu
+        _check_imu(np.asarray(imu.t_ns, dtype=np.int64), imu.gyro_radps, imu.accel_mps2)
+        x0 = problem.x0
+        P0 = np.diag(np.repeat(np.square(opts.init_sigma), 3))
+        self.state = MsckfState(np.asarray(x0.R_WB, float), np.asarray(x0.v_WB, float),
+                                np.asarray(x0.p_WB, float), np.asarray(x0.b, float), P0)
+        self.timer = _Timer()
+        t_start = time.perf_counter()
+        self.prop = _Propagator(problem, self.state, self.timer)
+        # ``problem.end_ns``: stop there, e.g. for ``lbdu run --duration``.
+        end_ns = problem.stop_ns(self.prop.end_ns)
+        self.gaps = problem.bridged_gaps(end_ns)
+        self.prop.bridge(self.gaps)
+        self.frames = _frames(problem, self.prop.now, end_ns)
+        self.obs = (_Observations(problem.tracks, [fi for fi, _ in self.frames if fi >= 0],
+                                  _whitener(self.cam), self.rest.frames)
+                    if self.cam is not None else None)
+        self.timer.add("update", t_start)
+        self.tests: list[tuple] = []   # per update: (t_ns, track ids, chi2, dof, accepted)
+        self.diag = _new_diagnostics()
+
+    def frame(self, fi: int, t_c: int) -> Divergence | None:
+        """Propagate to ``t_c``, clone, update with frame ``fi`` (-1: none), slide."""
+        state, opts, t0_ns = self.state, self.opts, self.problem.seq.t0_ns
+        self.prop.to(t_c)
+        bad = _non_finite(state, t_c, t0_ns, "IMU propagation")
+        if bad:
+            return bad
         clone_id = state.augment(t_c)
         if fi >= 0:
-            t0 = time.perf_counter()
-            obs.add(fi, clone_id, diag)
-            if rest.enabled and obs.at_rest(clone_id, cam, rest):
-                _zero_velocity_update(state, rest.sigma_mps ** 2, diag)
-            tids, selected = obs.select(state, clone_id, opts, diag)
-            test = _update(state, tids, obs.gather(selected), cam.T_BC, opts, diag) if tids else None
-            if test is not None:
-                tests.append(test)
-            timer.add("update", t0)
+            self._update(fi, clone_id)
+            bad = _non_finite(state, t_c, t0_ns, "the visual update")
+            if bad:
+                return bad
         if state.n_clones > opts.window:
-            if obs is not None:
-                obs.drop_clone(state.clone_ids[0])
+            if self.obs is not None:
+                self.obs.drop_clone(state.clone_ids[0])
             state.marginalize(0)
-        diag["frames"] += 1
-        out_t.append(t_c)
-        out_R.append(state.R_WB.copy())
-        out_p.append(state.p_WB.copy())
-        out_v.append(state.v_WB.copy())
-        out_b.append(state.b.copy())
-        out_cov.append(np.diag(state.P)[:NB].copy())
-        if opts.store_cov:
-            out_P.append(state.P[:NB, :NB].copy())
+        self.diag["frames"] += 1
+        return None
 
-    total = time.perf_counter() - t_start
-    timing = dict(timer.s, total=total)
-    if not out_t:
-        warnings.warn("no camera stamp inside the IMU span: empty trajectory", stacklevel=2)
-    R = np.asarray(out_R).reshape(-1, 3, 3)
-    if opts.store_cov:
-        diag["P_imu"] = np.asarray(out_P).reshape(-1, NB, NB)
-    return EstimatorResult(
-        t_ns=np.asarray(out_t, dtype=np.int64), p_WB=np.asarray(out_p).reshape(-1, 3),
-        q_WB_wxyz=so3.quat_from_matrix(R) if len(R) else np.zeros((0, 4)),
-        v_WB=np.asarray(out_v).reshape(-1, 3), b=np.asarray(out_b).reshape(-1, 6),
-        cov_diag=np.asarray(out_cov).reshape(-1, NB), timing_s=timing, diagnostics=diag,
-        innovations=_innovations(tests))
+    def _update(self, fi: int, clone_id: int) -> None:
+        state, opts, obs, diag = self.state, self.opts, self.obs, self.diag
+        t0 = time.perf_counter()
+        obs.add(fi, clone_id, diag)
+        if self.rest.enabled and obs.at_rest(clone_id, self.cam, self.rest):
+            _zero_velocity_update(state, self.rest.sigma_mps ** 2, diag)
+        tids, selected = obs.select(state, clone_id, opts, diag)
+        test = (_update(state, tids, obs.gather(selected), self.cam.T_BC, opts, diag)
+                if tids else None)
+        if test is not None:
+            self.tests.append(test)
+        self.timer.add("update", t0)
+
+    def run(self) -> EstimatorResult:
+        t_start = time.perf_counter()
+        out = _Outputs(self.opts.store_cov)
+        stopped = None
+        for fi, t_c in self.frames:
+            stopped = self.frame(fi, t_c)
+            if stopped is not None:
+                break
+            out.add(t_c, self.state)
+        timing = dict(self.timer.s, total=time.perf_counter() - t_start)
+        return out.result(timing_s=timing, diagnostics=self.diag,
+                          innovations=_innovations(self.tests), bridged_gaps=self.gaps,
+                          stopped=stopped)
+
+
+def run_msckf(problem: EstimationProblem) -> EstimatorResult:
+    """Run the MSCKF over ``problem``; estimates at each processed camera stamp (up to
+    the first non-finite state, where it stops and says so in ``result.stopped``)."""
+    return _Run(problem).run()
 
 
 def _innovations(tests: list[tuple]) -> Innovations:

@@ -11,7 +11,8 @@ factors re-roll their ODE when LM moves a bias far enough
 (:mod:`lbdu_gtsam.factors.interval`), the native ones use GTSAM's first-order
 bias correction. Should LM fail (GTSAM raises, or its optimum is not a plausible
 state at some keyframe: :func:`~lbdu_gtsam.smoother.graph.implausible_state`),
-the result is the initial values and ``diagnostics['batch_failed']`` says why.
+the result is the initial values and ``result.batch_failed`` says why. IMU gaps
+(``problem.imu_gaps``) are bridged as in the smoother.
 """
 
 from __future__ import annotations
@@ -33,7 +34,8 @@ from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, implausible_state,
 
 
 
-def _initial_states(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t: np.ndarray
+def _initial_states(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t: np.ndarray,
+                    bridged: frozenset[int]
                     ) -> tuple[list[gtsam.NavState], list[gtsam.imuBias.ConstantBias], dict]:
     """Initial nav states and biases at every keyframe, and what made them."""
     init = problem.options.batch.init
@@ -52,7 +54,7 @@ def _initial_states(problem: EstimationProblem, opts: GraphOptions, mode: str, k
             bias.append(by_kf[n][1])
             continue
         link = ImuLink(problem.model, mode, opts, int(kf_t[n - 1]), int(kf_t[n]), n,
-                       from_gtsam_bias(bias[-1]))
+                       from_gtsam_bias(bias[-1]), bridged)
         nv, b = link.predict(nav[-1], bias[-1])
         if implausible_state(nv, b, opts):
             nv, b = link.predict_held_bias(nav[-1], bias[-1])
@@ -62,7 +64,8 @@ def _initial_states(problem: EstimationProblem, opts: GraphOptions, mode: str, k
 
 
 def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t: np.ndarray,
-                frame_kf: np.ndarray, nav: list, bias: list
+                frame_kf: np.ndarray, nav: list, bias: list,
+                bridged: frozenset[int] = frozenset()
                 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int, int]:
     """The whole-run graph, its initial values, the number of smart factors and
     of keyframes at rest."""
@@ -75,7 +78,7 @@ def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t:
         values.insert(B(n), bias[n])
         if n:
             for f in ImuLink(problem.model, mode, opts, int(kf_t[n - 1]), int(kf_t[n]), n,
-                             from_gtsam_bias(bias[n - 1])).factors:
+                             from_gtsam_bias(bias[n - 1]), bridged).factors:
                 graph.add(f)
     tracks, n_smart = problem.tracks, 0
     if tracks is None or not tracks.num_obs:
@@ -113,8 +116,9 @@ def run_batch(problem: EstimationProblem) -> EstimatorResult:
     """``--estimator batch``: the LM optimum of the whole run at every keyframe.
 
     ``trajectories``: ``fixed_lag`` (filtered) and ``fixed_lag_smoothed`` when
-    initialized from the smoother. ``diagnostics``: LM errors and iterations, and
-    ``batch_failed`` (None, or why the initial values were returned).
+    initialized from the smoother. ``diagnostics``: LM errors and iterations;
+    ``batch_failed``: None, or why the initial values were returned; ``resets``: the
+    fixed-lag run's it started from.
     No ``cov_diag`` (whole-run marginals are not cheap).
     """
     return optimize_batch(problem)[0]
@@ -132,10 +136,13 @@ def optimize_batch(problem: EstimationProblem
     frames = tracks.frame_t_ns if tracks is not None else seq.cam_t_ns
     t_end = problem.stop_ns(int(seq.imu.t_ns[-1]))
     kf_t, frame_kf = keyframe_schedule(frames, problem.x0.t_ns, t_end, opts)
-    nav, bias, extra = _initial_states(problem, opts, mode, kf_t)
+    gaps = problem.bridged_gaps(t_end)
+    bridged = frozenset(g.k for g in gaps)
+    nav, bias, extra = _initial_states(problem, opts, mode, kf_t, bridged)
     t_init = time.perf_counter() - t_start
 
-    graph, values, n_smart, n_rest = build_graph(problem, opts, mode, kf_t, frame_kf, nav, bias)
+    graph, values, n_smart, n_rest = build_graph(problem, opts, mode, kf_t, frame_kf, nav, bias,
+                                                 bridged)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(problem.options.batch.iterations)
     t_opt = time.perf_counter()
@@ -162,14 +169,14 @@ def optimize_batch(problem: EstimationProblem
                               "rest_keyframes": n_rest,
                               "batch_init": extra["batch_init"], "initial_error": e0,
                               "final_error": e0 if failed else lm.error(),
-                              "iterations": lm.iterations(), "batch_failed": failed}
+                              "iterations": lm.iterations()}
     fl = extra.get("fixed_lag")
     if fl is not None:
         trajectories["fixed_lag"] = (fl.t_ns, fl.p_WB, fl.q_WB_wxyz)
         trajectories["fixed_lag_smoothed"] = fl.trajectories["smoothed"]
-        diag["fixed_lag_resets"] = fl.diagnostics["resets"]
     total = time.perf_counter() - t_start
     return EstimatorResult(kf_t, p, so3.quat_from_matrix(R), v, b, trajectories=trajectories,
                            timing_s={"total": total, "initial_values": t_init,
                                      "optimize": t_opt},
-                           diagnostics=diag), graph, est
+                           diagnostics=diag, resets=fl.resets if fl is not None else [],
+                           batch_failed=failed, bridged_gaps=gaps), graph, est

@@ -75,7 +75,7 @@ def measure(seq: "Sequence", model_dir: Path | None) -> dict:
         rows[f"{imu_factor} ({bias}/{noise})"] = {
             "seconds": secs, "cpu_s": cpu, "span_s": span, "realtime_factor": span / secs,
             "realtime_factor_cpu": span / cpu,
-            "keyframes": len(res.t_ns), "resets": res.diagnostics["resets"], "ape_m": ape}
+            "keyframes": len(res.t_ns), "resets": len(res.resets), "ape_m": ape}
     ref = rows["combined (raw/fixed)"]
     for r in rows.values():
         r["ratio_to_combined"] = r["seconds"] / ref["seconds"]

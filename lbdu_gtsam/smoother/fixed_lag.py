@@ -16,11 +16,16 @@ The latter is how a weak IMU fails, with no exception: at 10x the datasheet nois
 factors puts the accelerometer bias at 1e3 m/s^2, and the next ones at 1e100. Nothing of
 such a window is kept: it is rebuilt at the current keyframe from the state
 dead-reckoned from the last good estimate (or that estimate itself) with priors
-(``RESET_PRIOR_SCALE`` times the initial sigmas); ``diagnostics['resets']`` and
-``['reset_reasons']`` record each. While no window can be started, each keyframe
+(``RESET_PRIOR_SCALE`` times the initial sigmas); ``result.resets``
+(:class:`~lbdu_gtsam.estimator.Reset`) records each. While no window can be started, each keyframe
 is dead-reckoned from the last good state (bias held when the learned bias
 rollout is not usable) and listed in ``diagnostics['dead_reckoned_keyframes']``.
 So every emitted state passed the check: the smoother never emits a non-finite pose.
+Only the first window has nothing to fall back on: when it fails, the run stops
+with a :class:`~lbdu_gtsam.errors.DataError` naming GTSAM's error.
+
+IMU gaps (``problem.imu_gaps``): a keyframe link across a bridged gap is a weak
+motion prior (:class:`~lbdu_gtsam.smoother.graph.ImuLink`, :mod:`lbdu_gtsam.imu_gaps`).
 """
 
 from __future__ import annotations
@@ -32,7 +37,8 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from lbdu_gtsam import so3
-from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
+from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, Reset
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
 from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, NormalizedCamera,
                                        implausible_state, keyframe_schedule, nav_from_state,
@@ -71,6 +77,8 @@ class FixedLagVio:
         t_end = problem.stop_ns(int(seq.imu.t_ns[-1]))
         self.kf_t, self.frame_kf = keyframe_schedule(frames, problem.x0.t_ns, t_end, self.opts)
         self.kf_s = seconds(self.kf_t, seq.t0_ns)
+        self.gaps = problem.bridged_gaps(t_end)
+        self.bridged = frozenset(g.k for g in self.gaps)
         self.vision = None
         K = len(self.kf_t)
         self.at_rest = np.zeros(K, dtype=bool)
@@ -88,9 +96,9 @@ class FixedLagVio:
         self.smoothed_bias: dict[int, gtsam.imuBias.ConstantBias] = {}
         self.cov = np.full((K, 15), np.nan)
         self.diag = {"imu_factor": self.mode, "lag_s": self.opts.lag_s, "keyframes": K,
-                     "keyframe_every": self.opts.keyframe_every, "resets": 0,
-                     "reset_reasons": [], "dead_reckoned_keyframes": [],
+                     "keyframe_every": self.opts.keyframe_every, "dead_reckoned_keyframes": [],
                      "rest_keyframes": int(self.at_rest.sum()), "no_motion_factors": 0}
+        self.resets: list[Reset] = []
         self.t_update = 0.0
         self.links: list[ImuLink] = []
 
@@ -103,9 +111,13 @@ class FixedLagVio:
     # -- the run ------------------------------------------------------------------
     def run(self) -> EstimatorResult:
         t_start = time.perf_counter()
-        self._start(0, nav_from_state(self.problem.x0.R_WB, self.problem.x0.p_WB,
-                                      self.problem.x0.v_WB),
-                    to_gtsam_bias(self.problem.x0.b), scale=1.0)
+        x0 = self.problem.x0
+        try:
+            self._start(0, nav_from_state(x0.R_WB, x0.p_WB, x0.v_WB), to_gtsam_bias(x0.b),
+                        scale=1.0)
+        except RuntimeError as e:  # nothing to restart from: the run cannot begin
+            raise DataError("smoother", f"the first window (t = {self.kf_s[0]:.2f} s) failed: "
+                            f"{_one_line(e)}") from None
         for n in range(1, len(self.kf_t)):
             self.step(n)
         self._snapshot_window()
@@ -132,7 +144,7 @@ class FixedLagVio:
     def step(self, n: int) -> None:
         """Add keyframe ``n``: IMU link, dead-reckoned values, vision, update."""
         link = ImuLink(self.problem.model, self.mode, self.opts, int(self.kf_t[n - 1]),
-                       int(self.kf_t[n]), n, from_gtsam_bias(self.bias[n - 1]))
+                       int(self.kf_t[n]), n, from_gtsam_bias(self.bias[n - 1]), self.bridged)
         nav, bias = link.predict(self.nav[n - 1], self.bias[n - 1])
         if implausible_state(nav, bias, self.opts):
             nav, bias = link.predict_held_bias(self.nav[n - 1], self.bias[n - 1])
@@ -165,8 +177,7 @@ class FixedLagVio:
             self._restart(n, nav, bias)
 
     def _note_reset(self, n: int, e: Exception) -> None:
-        self.diag["resets"] += 1
-        self.diag["reset_reasons"].append(f"keyframe {n}: {' '.join(str(e).split())[:160]}")
+        self.resets.append(Reset(n, float(self.kf_s[n]), _one_line(e)))
 
     def _restart(self, n: int, nav: gtsam.NavState, bias: gtsam.imuBias.ConstantBias) -> None:
         """A new window at keyframe ``n`` from the dead-reckoned state or, should that
@@ -270,12 +281,19 @@ class FixedLagVio:
                                cov_diag=self.cov[ok] if self.opts.covariance else None,
                                trajectories={"smoothed": smoothed},
                                timing_s={"total": total_s, "smoother_update": self.t_update},
-                               diagnostics=dict(self.diag))
+                               diagnostics=dict(self.diag), resets=list(self.resets),
+                               bridged_gaps=list(self.gaps))
 
     def smoothed_states(self) -> tuple[list[int], list[gtsam.NavState], list]:
         """Keyframe indices with their smoothed NavState and bias (for the batch)."""
         sm = sorted(self.smoothed_nav)
         return sm, [self.smoothed_nav[n] for n in sm], [self.smoothed_bias[n] for n in sm]
+
+
+def _one_line(e: Exception) -> str:
+    """GTSAM's multi-line exception text on one line, without its generic advice
+    (at most 160 characters)."""
+    return " ".join(str(e).split()).split(" Thrown when")[0][:160]
 
 
 def camera_for(problem: EstimationProblem, opts: GraphOptions) -> NormalizedCamera:

@@ -42,6 +42,7 @@ from lbdu_gtsam.factors.neural_bias import neural_bias_factor
 from lbdu_gtsam.factors.preintegration import (combined_params, from_gtsam_bias, imu_params,
                                                imu_segments, preintegrate, to_gtsam_bias,
                                                to_gtsam_order)
+from lbdu_gtsam.imu_gaps import bridge_psd
 from lbdu_gtsam.imu_model import BoundImuModel, RandomWalkBias
 from lbdu_gtsam.vision.motion import RestOptions, rest_frames
 from lbdu_gtsam.vision.rig import EstimatorCamera
@@ -149,21 +150,33 @@ def keyframe_schedule(frame_t_ns: np.ndarray | None, t0_ns: int, t_end_ns: int,
 
 
 class ImuLink:
-    """The IMU factors between keyframes ``n-1`` and ``n`` in one of the modes above."""
+    """The IMU factors between keyframes ``n-1`` and ``n`` in one of the modes above.
+
+    ``bridged``: the sample indices ``k`` whose interval is a bridged IMU gap
+    (:mod:`lbdu_gtsam.imu_gaps`). A link over one is a weak motion prior: the
+    native factors (bias held across, whatever the bias model) with the bridge's
+    noise densities on the gap, so vision re-anchors the states after it.
+    """
 
     def __init__(self, model: BoundImuModel, mode: str, opts: GraphOptions,
-                 t_i_ns: int, t_j_ns: int, n: int, b_i_ga: np.ndarray) -> None:
+                 t_i_ns: int, t_j_ns: int, n: int, b_i_ga: np.ndarray,
+                 bridged: frozenset[int] = frozenset()) -> None:
         i, j = n - 1, n
+        seg = imu_segments(model.imu.t_ns, t_i_ns, t_j_ns)
+        gap = np.isin(seg.k, list(bridged)) if bridged else np.zeros(len(seg.k), bool)
+        if gap.any() and mode == "learned":
+            mode = "native"
         self.mode, self.model = mode, model
         self.t_i_ns, self.t_j_ns = t_i_ns, t_j_ns
+        self.bridged = bool(gap.any())
         if mode == "learned":
             self.interval = ImuInterval(model, t_i_ns, t_j_ns, b_i_ga, reroll_threshold=(
                 opts.reroll_gyro_radps, opts.reroll_accel_mps2))
             self.factors = [learned_imu_factor(self.interval, X(i), V(i), X(j), V(j), B(i)),
                             neural_bias_factor(self.interval, B(i), B(j))]
             return
-        seg = imu_segments(model.imu.t_ns, t_i_ns, t_j_ns)
         psd = model.noise_psd[seg.k]
+        psd[gap] = bridge_psd(psd[gap])
         if mode == "native":
             self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga, params=imu_params())
             walk = gtsam.noiseModel.Diagonal.Variances(
