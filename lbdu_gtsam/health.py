@@ -56,6 +56,7 @@ class Health:
 
     @property
     def diverged(self) -> DivergenceKind | None:
+        """The earliest divergence's kind (one without a time last), or None."""
         return self.divergences[0].kind if self.divergences else None
 
     def to_json(self, result: EstimatorResult) -> dict:
@@ -151,6 +152,7 @@ def assess(problem: EstimationProblem, result: EstimatorResult) -> Health:
                 f"the last feature at {h.vision_end_s:.2f} s"
             h.warnings.append(f"vision ends {h.imu_only_tail_s:.1f} s before the estimates "
                               f"({end}): IMU only after it")
+    h.divergences.sort(key=lambda d: (d.t_s is None, d.t_s or 0.0))   # earliest first
     for g in result.bridged_gaps:
         h.warnings.append(f"IMU gap bridged at {g.start_s:.3f} s (t_ns {g.t_ns}), "
                           f"{g.length_s:.3f} s long")
