@@ -263,9 +263,14 @@ def tables_markdown(rows: Rows, sections: list[str]) -> str:
 
 # --- figures ------------------------------------------------------------------------------
 
+def _finite_or_inf(x: float | None) -> float:
+    return float(x) if x is not None and math.isfinite(x) else math.inf
+
+
 def _median_repeat(rows: Rows, **kw) -> Cell | None:
     """The repeat with the median APE (the paper shows that run), lower middle when even."""
-    cands = sorted((m.get("ape_m", math.inf), c.repeat, c) for c, m in rows.where(**kw))
+    # A diverged repeat (APE NaN, lbdu_gtsam.eval.cells.diverged_cell) sorts last.
+    cands = sorted((_finite_or_inf(m.get("ape_m")), c.repeat, c) for c, m in rows.where(**kw))
     return cands[(len(cands) - 1) // 2][2] if cands else None
 
 
