@@ -134,3 +134,14 @@ def test_experiment_cells_count_a_diverged_run_as_diverged(sim, tmp_path, monkey
     assert np.isfinite(m["as_measured"]["ape_m"])
     md = method_table(["A"], ["msckf"], ["APE"], lambda r, k, q: [0.1, m["ape_m"]])
     assert "(1/2 finite)" in md
+
+
+def test_the_median_repeat_of_a_report_never_is_a_diverged_one():
+    from lbdu_gtsam.eval.grid import Cell
+    from lbdu_gtsam.eval.report import _median_repeat
+
+    class Rows:
+        def where(self, **kw):
+            return [(Cell("t", "s", "msckf", "raw", "fixed", i), {"ape_m": a})
+                    for i, a in enumerate([math.nan, 0.3, 0.1])]
+    assert _median_repeat(Rows()).repeat == 1        # median of 0.1, 0.3 and a diverged run
