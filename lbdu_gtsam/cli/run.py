@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_float, positive_int
@@ -12,7 +13,8 @@ FLAG_KEYS = {"data": "data", "estimator": "estimator", "model": "imu.model", "bi
              "noise": "imu.noise", "vision": "vision.source", "seed": "vision.seed",
              "outage": "protocols.outage", "distortion": "protocols.distortion",
              "init": "init.mode", "duration": "duration_s",
-             "sigma_px": "options.camera.sigma_px", "window": "options.msckf.window"}
+             "sigma_px": "options.camera.sigma_px", "window": "options.msckf.window",
+             "max_imu_gap": "imu.max_gap_s", "imu_gaps": "imu.gaps"}
 
 
 class _PrintConfig(argparse.Action):
@@ -27,7 +29,7 @@ class _PrintConfig(argparse.Action):
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from lbdu_gtsam.choices import BiasMode, Distortion, InitMode, NoiseMode
+    from lbdu_gtsam.choices import BiasMode, Distortion, ImuGapMode, InitMode, NoiseMode
     from lbdu_gtsam.runner import ESTIMATORS
 
     p = sub.add_parser("run", help="run an estimator (filter, smoother) on a sequence",
@@ -35,7 +37,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "Writes trajectory.tum, metrics.json, cov_diag.npy, timing.json, run.json "
                        "and config.yaml (the resolved config: --config it to repeat the run). "
                        "Settings come from the defaults, then --config, then the flags given. "
-                       "--out must be new or empty unless --overwrite.")
+                       "--out must be new or empty unless --overwrite. "
+                       "Exit status: 0 done; 2 bad input (e.g. an IMU gap without --imu-gaps "
+                       "bridge); 3 the estimate diverged (outputs written, metrics.json "
+                       "'diverged' says why).")
     p.add_argument("--config", type=Path, metavar="YAML",
                    help="run config file (see --print-config); flags given override it")
     p.add_argument("--print-config", action=_PrintConfig, nargs=0,
@@ -59,6 +64,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=positive_float, metavar="S", help="stop S s after the start")
     p.add_argument("--sigma-px", type=positive_float, help="feature noise std in px (default 1)")
     p.add_argument("--window", type=positive_int, help="MSCKF clone window (default 10)")
+    p.add_argument("--max-imu-gap", type=positive_float, metavar="S",
+                   help="longest IMU sample interval that is not a gap, s (default 5 x the "
+                   "median interval: 25 ms at 200 Hz)")
+    p.add_argument("--imu-gaps", choices=ImuGapMode.values(),
+                   help="a longer gap stops the run (error, the default: exit 2) or is bridged "
+                   "(bridge: inflated IMU noise across it, recorded in metrics.json)")
     p.add_argument("--out", required=True, type=Path, help="output folder (new or empty)")
     add_overwrite(p)
     p.set_defaults(func=main)
@@ -66,6 +77,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from lbdu_gtsam.config import load_run_file, to_run_config
+    from lbdu_gtsam.health import DIVERGED_EXIT
     from lbdu_gtsam.io.out_dir import prepare_out_dir
     from lbdu_gtsam.runner import run
 
@@ -87,4 +99,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"coverage: ground truth covers {metrics['gt_covered_s']:.1f} s of the estimate's "
               f"{metrics['est_span_s']:.1f} s; {metrics['scored_fraction']:.1%} of the estimates "
               "scored")
+    if metrics.get("diverged"):
+        # The outputs are written (to look at), but the numbers are not a result.
+        print(f"lbdu run: error: the estimate diverged ({'; '.join(metrics['divergence'])}); "
+              f"see {args.out / 'metrics.json'}", file=sys.stderr)
+        return DIVERGED_EXIT
     return 0
