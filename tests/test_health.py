@@ -25,15 +25,17 @@ from lbdu_gtsam.types import ImuSamples
 def sim(tmp_path_factory):
     d = tmp_path_factory.mktemp("health")
     seq = simulate(d / "seq", duration_s=20.0, seed=3)
+    # Finite weights (the loader refuses non-finite ones) whose noise densities
+    # overflow: exp(1e4) is inf.
     m = ImuModel(ModelConfig(width=8, noise_hidden=4, noise_log_psd0=[0.0] * 6))
     with torch.no_grad():
-        for p in m.parameters():
-            p.fill_(float("nan"))
-    return d / "seq", seq, save_model(m, d / "nan_model")
+        for dec in (m.noise.d_g, m.noise.d_a):
+            dec[2].bias.fill_(1e4)
+    return d / "seq", seq, save_model(m, d / "inf_noise_model")
 
 
 def test_a_non_finite_msckf_state_stops_the_run_with_the_diverged_exit(sim, tmp_path, capsys):
-    """Non-finite learned noise (broken weights): the filter stops at the first
+    """Non-finite learned noise (overflowing weights): the filter stops at the first
     non-finite state and says when; it used to end in scipy's ValueError traceback."""
     d, _, model = sim
     out = tmp_path / "o"

@@ -17,7 +17,7 @@ from lbdu_gtsam.cli import main
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval.experiments import EXPERIMENTS, plan
 from lbdu_gtsam.eval.grid import dumps
-from lbdu_gtsam.eval.report import write_report
+from lbdu_gtsam.eval.experiments import write_report
 from lbdu_gtsam.io.tum import read_tum
 from lbdu_gtsam.sim.simulate import simulate
 
