@@ -18,9 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from tqdm import tqdm
-
 from lbdu_gtsam.eval.grid import Cell, dumps
+from lbdu_gtsam.progress import progress
 
 # A cell function: (cell, cell_dir, context) -> JSON-able metrics dict.
 CellFn = Callable[[Cell, Path, dict], dict]
@@ -75,7 +74,7 @@ def run_cells(fn: CellFn, cells: list[Cell], out_dir: Path, context: dict, *,
     skipped = len(results)
     failed: dict[str, str] = {}
     jobs = [(c, str(cells_dir / c.key)) for c in todo]
-    bar = tqdm(total=len(jobs), desc=f"cells ({executor})", unit="cell")
+    bar = progress(None, f"experiment cells ({executor})", total=len(jobs), unit="cell")
     for key, metrics, err in _dispatch(fn, jobs, context, executor, workers, ray_address):
         bar.update(1)
         if err is None:

@@ -8,8 +8,9 @@ apart. ``ESTIMATORS`` maps a name to ``"module:function"``; the function takes a
 Outputs in the run folder: ``trajectory.tum`` (estimates at the camera stamps),
 ``metrics.json`` (APE/AOE/RPE/ROE against the ground truth, when there is one),
 ``cov_diag.npy`` ((M,15) error-state variances at the same stamps), ``bias.npy``
-((M,6) estimated [b_g rad/s, b_a m/s^2] at the same stamps), ``timing.json``
-and ``run.json`` (the options, the sequence and what was chosen).
+((M,6) estimated [b_g rad/s, b_a m/s^2] at the same stamps), ``timing.json``,
+``run.json`` (the options, the sequence and what was chosen) and, with a ground truth,
+``trajectory.png`` and ``errors.png`` (:mod:`lbdu_gtsam.eval.run_figures`).
 """
 
 from __future__ import annotations
@@ -219,6 +220,8 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     _write_json(out / "metrics.json", metrics)
     _write_json(out / "timing.json", timing)
     _write_json(out / "run.json", {"config": config, "notes": notes, "diagnostics": diag})
+    from lbdu_gtsam.eval.run_figures import write_for_run
+    write_for_run(problem.seq, result, out, unaligned=cfg.init == "gt", outage=cfg.outage)
     return result, metrics
 
 

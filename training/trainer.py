@@ -262,6 +262,8 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     """
     from tqdm import tqdm
 
+    from lbdu_gtsam.progress import progress as progress_bar
+
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / CHECKPOINT
@@ -312,8 +314,8 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
             g = torch.Generator().manual_seed(seed * 1_000_003 + si * 10_007 + epoch)
             perm = torch.randperm(len(ch.seq), generator=g)
             sums: dict[str, float] = {}
-            bar = tqdm(perm.split(per_batch), desc=f"{stage} {epoch + 1}/{epochs}",
-                       disable=not progress, leave=False)
+            bar = progress_bar(perm.split(per_batch), f"train {stage} epoch {epoch + 1}/{epochs}",
+                               unit="batch", disable=not progress)
             for idx in bar:
                 ls = _stage_step(model, stage, preset, ch, idx, b_start[idx], seqs_u, gt_log_var)
                 for k, o in opts.items():

@@ -37,6 +37,7 @@ from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, win
                                            window_starts)
 from lbdu_gtsam.diagnose.trace import (TraceProblem, default_candidates, segment_biases,
                                        seq_windows, stack)
+from lbdu_gtsam.progress import progress
 from lbdu_gtsam.types import GRAVITY_MPS2, Sequence
 
 if TYPE_CHECKING:
@@ -83,7 +84,7 @@ def trace(seqs: list[Sequence], opts: Options = Options(), model: ModelFactory =
     (m/s^2) the magnitude the residuals integrate with."""
     cands = default_candidates(None if opts.candidates is None else list(opts.candidates))
     wins = [seq_windows(s, model(s), _steps(s, opts.trace_window_s), opts.segment_s, cands,
-                        gravity=gravity) for s in seqs]
+                        gravity=gravity) for s in progress(seqs, "diagnose: trace", unit="seq")]
     problem = stack(wins, cands)
     return problem, forward_select(problem.design, opts.alpha, opts.max_effects)
 

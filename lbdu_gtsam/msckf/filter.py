@@ -28,6 +28,7 @@ from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, Innovations
 from lbdu_gtsam.msckf import update as upd
 from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise, transition
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
+from lbdu_gtsam.progress import progress
 from lbdu_gtsam.vision.motion import RestOptions, at_rest
 
 
@@ -231,7 +232,7 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
             "updates_failed": 0, "zero_velocity_updates": 0, "frames": 0}
     out_t, out_R, out_p, out_v, out_b, out_cov, out_P = [], [], [], [], [], [], []
 
-    for fi, t_c in frames:
+    for fi, t_c in progress(frames, "msckf: frames", unit="frame"):
         prop.to(t_c)
         clone_id = state.augment(t_c)
         if fi >= 0:

@@ -26,6 +26,7 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
+from lbdu_gtsam.progress import progress
 from lbdu_gtsam.smoother.fixed_lag import FixedLagVio, camera_for
 from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, implausible_state,
                                        keyframe_schedule, nav_from_state, prior_factors,
@@ -73,7 +74,7 @@ def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t:
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for f in prior_factors(0, nav[0], bias[0], opts):
         graph.add(f)
-    for n in range(len(kf_t)):
+    for n in progress(range(len(kf_t)), "batch: graph", unit="kf"):
         values.insert(X(n), nav[n].pose())
         values.insert(V(n), nav[n].velocity())
         values.insert(B(n), bias[n])

@@ -35,6 +35,7 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
 from lbdu_gtsam.io.asl import require_calib
+from lbdu_gtsam.progress import progress
 from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, NormalizedCamera,
                                        implausible_state, keyframe_schedule, nav_from_state,
                                        prior_factors, resolve_imu_factor, rest_factors,
@@ -106,7 +107,7 @@ class FixedLagVio:
         self._start(0, nav_from_state(self.problem.x0.R_WB, self.problem.x0.p_WB,
                                       self.problem.x0.v_WB),
                     to_gtsam_bias(self.problem.x0.b), scale=1.0)
-        for n in range(1, len(self.kf_t)):
+        for n in progress(range(1, len(self.kf_t)), "smoother: keyframes", unit="kf"):
             self.step(n)
         self._snapshot_window()
         return self._result(time.perf_counter() - t_start)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.progress import progress
 from lbdu_gtsam.types import CameraCalib, seconds
 from lbdu_gtsam.vision import camera
 from lbdu_gtsam.vision.protocols import ShiftRamp, pixel_shift_px, shift_image
@@ -73,7 +74,8 @@ class KltTracker:
             self.t0_ns = int(t_ns[0])
         cv2.setRNGSeed(self.cfg.seed)
         frames, ids, uvs = [], [], []
-        for k, (path, t) in enumerate(zip(image_paths, t_ns)):
+        for k, (path, t) in enumerate(progress(zip(image_paths, t_ns), "KLT: images",
+                                                total=len(t_ns), unit="image")):
             t_read = time.perf_counter()
             image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             if image is None:
