@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from pathlib import Path
 
 from lbdu_gtsam.eval.align import ALIGNMENTS, ASSOCIATIONS
 
@@ -24,6 +26,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-diff", type=float, default=0.01,
                    help="largest stamp difference for --assoc nearest, s (default: 0.01)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--plot", metavar="PNG", type=Path,
+                   help="write the trajectory (top and side views) to PNG and the errors over "
+                   "time to PNG's name with _errors, e.g. run.png and run_errors.png")
     p.set_defaults(func=run)
 
 
@@ -41,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
     gt = load_groundtruth(args.gt)
     ev = evaluate(est, gt, align_method=args.align, delta_m=args.delta,
                   association=args.assoc, max_diff_s=args.max_diff)
+    if args.plot:
+        _plot(args, est, gt)
     if args.json:
         print(json.dumps({"est": str(args.est), "gt": str(args.gt), **ev.to_dict()}, indent=2))
         return 0
@@ -60,3 +67,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"RPE/ROE  n/a: the ground-truth path ({ev.path_length_m:.2f} m) is shorter "
               f"than --delta {r.delta_m:g} m")
     return 0
+
+
+def _plot(args: argparse.Namespace, est, gt) -> None:
+    from lbdu_gtsam.eval.run_figures import run_view, write_run_figures
+
+    if args.plot.suffix.lower() != ".png":
+        from lbdu_gtsam.errors import DataError
+        raise DataError("--plot", f"expected a .png file name, got {str(args.plot)!r}")
+    v = run_view(est, gt, align_method=args.align, association=args.assoc,
+                 max_diff_s=args.max_diff, title=Path(args.est).name)
+    paths = write_run_figures(v, args.plot, args.plot.with_name(f"{args.plot.stem}_errors.png"))
+    # stderr: stdout stays the table or the JSON, whatever was asked for.
+    print("plots: " + ", ".join(map(str, paths)), file=sys.stderr)
