@@ -1,4 +1,5 @@
-"""``lbdu features``: make feature tracks (simulate, KLT-track, import) and save them."""
+"""``lbdu features``: make feature tracks (simulate, KLT-track, import) and save them, or
+draw one frame of them (show)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ from lbdu_gtsam.errors import DataError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("features", help="make feature tracks: simulate, track images, import")
+    p = sub.add_parser("features", help="make feature tracks (simulate, track images, import) "
+                       "or draw one frame of them (show)")
     fsub = p.add_subparsers(dest="features_command", required=True)
 
     sim = fsub.add_parser("simulate", help="semi-synthetic tracks along a sequence's ground truth")
@@ -30,6 +32,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     imp.add_argument("--data", help="its sequence folder, for calibration and exact stamps "
                      "(default: the CSV's folder when it is one)")
     imp.set_defaults(func=_import)
+
+    show = fsub.add_parser("show", help="draw one frame's tracks, with trails, over its image",
+                           description="Draw the tracks of frame K of a track file (saved "
+                           ".npz/.csv tracks or an EqVIO csv) with their positions in the "
+                           "frames before, over the camera image when the sequence has it.")
+    show.add_argument("file", type=Path, help="track file: .npz/.csv from `lbdu features`, or "
+                      "an EqVIO csv")
+    show.add_argument("--frame", type=int, required=True, metavar="K",
+                      help="frame index in the file, from 0")
+    show.add_argument("--out", type=Path, required=True, metavar="PNG", help="output image")
+    show.add_argument("--data", type=Path, help="the sequence folder, for the image and the "
+                      "camera (default: the file's folder when it is one)")
+    show.add_argument("--trail", type=int, default=10, metavar="N",
+                      help="frames of trail behind each track (default 10)")
+    show.set_defaults(func=_show)
 
     for q in (sim, trk, imp):
         q.add_argument("--out", required=True, help="output file, .npz or .csv")
@@ -126,3 +143,51 @@ def _import(args: argparse.Namespace) -> int:
           f"outside the image (kept)")
     t0_ns = seq.t0_ns if seq else int(tracks.frame_t_ns[0])
     return _finish(args, tracks, calib, t0_ns, outage, ramp)
+
+
+def _show(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from lbdu_gtsam.io.asl import is_sequence_dir
+    from lbdu_gtsam.vision.show import frame_figure, frame_tracks, image_at
+
+    if args.out.suffix.lower() != ".png":
+        raise DataError("--out", f"expected a .png file name, got {str(args.out)!r}")
+    path = args.file
+    if not path.is_file():
+        raise DataError(path, "file not found (expected saved tracks .npz/.csv or an EqVIO csv)")
+    seq_dir = args.data or (path.parent if is_sequence_dir(path.parent) else None)
+    seq = _load(seq_dir) if seq_dir else None
+    tracks = _read_any_tracks(path, seq)
+    ft = frame_tracks(tracks, args.frame, args.trail, path)
+    image = image_at(seq.image_paths, seq.cam_t_ns, ft.t_ns) if seq and seq.image_paths else None
+    if seq is not None and seq.calib is not None:
+        size = tuple(int(x) for x in seq.calib.resolution)
+    else:  # no camera model: a canvas just holding every pixel of the file
+        size = tuple(int(np.ceil(x)) + 1 for x in tracks.uv_px.max(axis=0)) if tracks.num_obs \
+            else (640, 480)
+    t_s = (ft.t_ns - (seq.t0_ns if seq else int(tracks.frame_t_ns[0]))) * 1e-9
+    title = (f"{path.name}: frame {ft.frame}, {t_s:.2f} s from the start\n"
+             f"{len(ft.track_ids)} tracks, trails of up to {args.trail} frames; "
+             + ("over its camera image" if image is not None else "no image of this frame"))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    frame_figure(ft, image, size, title).savefig(args.out)
+    print(f"{args.out}: {title.replace(chr(10), '; ')}")
+    return 0
+
+
+def _read_any_tracks(path: Path, seq):
+    """Saved tracks or an EqVIO csv (told apart by its first column, ``row_type``)."""
+    from lbdu_gtsam.vision.store import load_tracks
+
+    if path.suffix != ".csv" or not _first_line(path).lstrip().startswith("row_type"):
+        return load_tracks(path)
+    from lbdu_gtsam.vision.eqvio import read_eqvio_tracks
+
+    return read_eqvio_tracks(path, calib=seq.calib if seq else None,
+                             cam_t_ns=seq.cam_t_ns if seq else None)[0]
+
+
+def _first_line(path: Path) -> str:
+    with open(path, errors="replace") as f:
+        return f.readline()
