@@ -167,7 +167,7 @@ def errors_figure(v: RunView):
 
 
 def write_for_run(seq: Sequence, result: EstimatorResult, out_dir: Path, *, unaligned: bool,
-                  outage: str | None = None) -> list[Path]:
+                  outage: str | None = None, estimator: str = "") -> list[Path]:
     """``lbdu run``'s ``trajectory.png`` and ``errors.png`` in ``out_dir``; none without a
     ground truth covering the estimate. ``unaligned``: the run started from the ground
     truth (``--init gt``), so the estimate is drawn in its own frame with its ±3σ band."""
@@ -180,7 +180,8 @@ def write_for_run(seq: Sequence, result: EstimatorResult, out_dir: Path, *, unal
     try:
         v = run_view(est, seq.gt, t0_ns=seq.t0_ns, cov_diag=result.cov_diag,
                      outage=parse_outage(outage) if outage else None,
-                     align_method="none" if unaligned else "se3", title=seq.name)
+                     align_method="none" if unaligned else "se3",
+                     title=f"{seq.name}, {estimator}" if estimator else seq.name)
     except DataError:
         return []  # nothing to associate or align
     out_dir = Path(out_dir)

@@ -9,12 +9,16 @@
 4. Diagnose a sequence that carries an effect nobody declared (a +1 % gyro scale
    planted into the test IMU), and fit the fix.
 5. Print a compact table; write plots and ``report.md`` under ``--out``.
+
+Each step is named on stderr as it starts (:data:`STEPS`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,33 +84,65 @@ def _with_effect(seq: Sequence) -> Sequence:
     return dataclasses.replace(seq, imu=imu, name=f"{seq.name}+undeclared")
 
 
+STEPS = ("make the data", "train the learned IMU models",
+         "run the filter and the smoother through the outage",
+         "diagnose an undeclared IMU effect", "write the figures and report.md")
+
+
 def run_demo(out: Path, data: Path | None = None, quick: bool = False,
              progress: bool = True) -> dict:
-    """Run every step; returns the summary that ``report.md`` shows."""
-    from lbdu_gtsam.diagnose import pipeline
-    from lbdu_gtsam.diagnose import report as diag_report
-    from lbdu_gtsam.eval.cells import cell_series
-    from lbdu_gtsam.runner import RunConfig, run
-    from lbdu_gtsam.training.data import prepare
-    from lbdu_gtsam.training.trainer import PRESETS, train
-
+    """Run every step, naming each on stderr; returns the summary that ``report.md`` shows.
+    ``progress``: the training's bars (on a terminal only)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     plan = QUICK if quick else FULL
-    clock = {}
+    clock: dict[str, float] = {}
+    with _step(1, clock, "data_s"):
+        train_seqs, test, dataset = _data(out, data, plan)
+    with _step(2, clock, "train_s"):
+        model_dir = _train(out / "model", train_seqs, dataset, data, plan, progress)
+    outage = (plan.outage_start_s, plan.outage_s)
+    with _step(3, clock, "estimators_s"):
+        runs, series = _estimators(out / "runs", test, model_dir, outage)
+    with _step(4, clock, "diagnose_s"):
+        diagnosis = _diagnose(test, out / "diagnose")
+    with _step(5, clock, "figures_s"):
+        figures = _plots(test, series, runs, outage, out / "figures")
+    summary = {"data": "simulated" if data is None else str(data), "test_sequence": test.name,
+               "outage": list(outage), "runs": runs, "planted_effect": list(PLANTED_EFFECT),
+               "diagnosis": {k: diagnosis.json[k] for k in
+                             ("accepted", "accepted_joint", "fix", "before_after_open_loop")},
+               "time_s": clock, "figures": [str(p.relative_to(out)) for p in figures]}
+    (out / "report.md").write_text(markdown(summary))
+    return summary
+
+
+@contextmanager
+def _step(k: int, clock: dict[str, float], key: str) -> Iterator[None]:
+    """Name step ``k`` of :data:`STEPS` on stderr and time it into ``clock[key]``."""
+    from lbdu_gtsam.progress import step
+
+    step(k, len(STEPS), STEPS[k - 1])
     t = time.perf_counter()
+    yield
+    clock[key] = time.perf_counter() - t
+
+
+def _data(out: Path, data: Path | None, plan: DemoPlan) -> tuple[list[Sequence], Sequence, str]:
     if data is None:
         train_seqs, test = _simulated(out / "data", plan)
-        dataset = "sim"
-    else:
-        train_seqs, test, dataset = _real(Path(data))
-    clock["data_s"] = time.perf_counter() - t
+        return train_seqs, test, "sim"
+    return _real(Path(data))
 
-    t = time.perf_counter()
+
+def _train(model_dir: Path, train_seqs: list[Sequence], dataset: str, data: Path | None,
+           plan: DemoPlan, progress: bool) -> Path:
+    from lbdu_gtsam.training.data import prepare
+    from lbdu_gtsam.training.trainer import PRESETS, train
+
     preset = PRESETS["cpu-quick"]
     if plan.epochs is not None:
         preset = dataclasses.replace(preset, epochs=plan.epochs, noise_epochs=plan.epochs)
-    model_dir = out / "model"
     # The simulator's IMU has no scale or misalignment (none is planted in training), so
     # the demo trains the paper's form, the ODE on the raw samples. Measured with the
     # Linear front end instead (`lbdu train`'s default): MSCKF Learned+Learned 0.951 m APE
@@ -115,11 +151,16 @@ def run_demo(out: Path, data: Path | None = None, quick: bool = False,
           preset=preset, noise=train_seqs[0].noise, dataset=dataset, progress=progress,
           meta={"demo": True, "data": str(data) if data else "simulated"},
           ode_input="raw" if data is None else "linear")
-    clock["train_s"] = time.perf_counter() - t
+    return model_dir
 
-    outage = (plan.outage_start_s, plan.outage_s)
+
+def _estimators(out: Path, test: Sequence, model_dir: Path, outage: tuple[float, float]
+                ) -> tuple[dict, dict]:
+    """Each estimator in each mode on ``test`` through ``outage``: metrics and error series."""
+    from lbdu_gtsam.eval.cells import cell_series
+    from lbdu_gtsam.runner import RunConfig, run
+
     runs, series = {}, {}
-    t = time.perf_counter()
     for est in ESTIMATORS:
         for bias, noise in MODES:
             label = f"{est} {bias}+{noise}"
@@ -127,42 +168,37 @@ def run_demo(out: Path, data: Path | None = None, quick: bool = False,
                             noise=noise, vision="simulate", outage=f"{outage[0]:g}:{outage[1]:g}",
                             seed=0)
             t_run = time.perf_counter()
-            result, metrics = run(cfg, out / "runs" / f"{est}_{bias}-{noise}", seq=test)
+            result, metrics = run(cfg, out / f"{est}_{bias}-{noise}", seq=test)
             runs[label] = {**metrics, "wall_s": time.perf_counter() - t_run}
             try:
                 series[label] = cell_series(test, result.t_ns, result.p_WB, result.q_WB_wxyz,
                                             result.b, result.cov_diag, outage)
             except ValueError:
                 series[label] = None  # too few estimates inside the ground truth to plot
-    clock["estimators_s"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    planted = _with_effect(test)
-    diagnosis = pipeline.diagnose([planted])
-    diag_report.write(diagnosis, out / "diagnose")
-    clock["diagnose_s"] = time.perf_counter() - t
-
-    figures = _plots(test, series, outage, out / "figures")
-    summary = {"data": "simulated" if data is None else str(data), "test_sequence": test.name,
-               "outage": list(outage), "runs": runs, "planted_effect": list(PLANTED_EFFECT),
-               "diagnosis": {"accepted": diagnosis.json["accepted"],
-                             "top": diagnosis.json["ranked_effects"][:3],
-                             "before_after": diagnosis.json["before_after_open_loop"]},
-               "time_s": clock, "figures": [str(p.relative_to(out)) for p in figures]}
-    (out / "report.md").write_text(markdown(summary))
-    return summary
+    return runs, series
 
 
-def _plots(seq: Sequence, series: dict, outage: tuple[float, float], out: Path) -> list[Path]:
+def _diagnose(test: Sequence, out: Path):
+    from lbdu_gtsam.diagnose import pipeline
+    from lbdu_gtsam.diagnose import report as diag_report
+
+    diagnosis = pipeline.diagnose([_with_effect(test)])
+    diag_report.write(diagnosis, out)
+    return diagnosis
+
+
+def _plots(seq: Sequence, series: dict, runs: dict, outage: tuple[float, float],
+           out: Path) -> list[Path]:
     from lbdu_gtsam.eval import figures
 
     ok = {k: s for k, s in series.items() if s is not None}
     if not ok:
         return []
-    gt = seq.gt
-    paths = figures.trajectory_xy(gt.p_WB[:, :2], {k: (s["t_s"], s["p_est"][:, :2])
-                                                   for k, s in ok.items()},
-                                  out / "trajectory_xy", outage=outage, title=seq.name)
+    panels = {f"{k}: APE {_num(runs[k].get('ape_m'), 2)} m": (s["t_s"], s["p_est"][:, :2])
+              for k, s in ok.items()}
+    paths = figures.trajectory_xy_panels(seq.gt.p_WB[:, :2], panels, out / "trajectory_xy",
+                                         outage=outage, title=f"{seq.name}: top view, "
+                                         "SE(3)-aligned estimate over the ground truth")
     band = {k: (s["t_s"], s["pos_err_pre_m"], s["pos_err_pre_m"], s["pos_err_pre_m"])
             for k, s in ok.items()}
     paths += figures.error_over_time([("position error (m)", band)], out / "position_error",
@@ -188,17 +224,28 @@ def results_table(runs: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+METRIC_TERMS = (
+    "APE / AOE: RMSE of the position (m) / orientation (deg) error over the run, after "
+    "SE(3) alignment to the ground truth.",
+    "RPE / ROE: mean translation (m) / rotation (deg) error over segments of 1 m of "
+    "ground-truth path.",
+    "raw+fixed: the raw IMU with a random-walk bias and the datasheet noise densities.",
+    "learned+learned: the learned bias ODE for the bias and the learned uncertainty model "
+    "for the noise.",
+    "msckf: the error-state MSCKF filter; smoother: the GTSAM fixed-lag smoother.",
+)
+
+
 def markdown(s: dict) -> str:
+    from lbdu_gtsam.diagnose.report import OPEN_LOOP_TERMS, display, fix_lines
+
     name, value = s["planted_effect"]
-    top = s["diagnosis"]["top"]
-    top_lines = "\n".join(
-        f"- {e['name']} ({e['unit']}): "
-        + ", ".join(f"{a['axis']} {a['estimate']:.4g} ± {a['stderr']:.2g}" for a in e["axes"])
-        + f"; Holm p = {e['p_holm']:.2g}{' (accepted)' if e['accepted'] else ''}"
-        for e in top) or "- no candidate"
+    planted, unit = display(value, "fraction")
     ba = "\n".join(f"| {r['horizon_s']:g} s | {_fmt_err(r['before'])} | {_fmt_err(r['after'])} |"
-                   for r in s["diagnosis"]["before_after"])
+                   for r in s["diagnosis"]["before_after_open_loop"])
     figs = "\n".join(f"![{Path(f).stem}]({f})" for f in s["figures"] if f.endswith(".png"))
+    terms = "\n".join(f"- {t}" for t in METRIC_TERMS)
+    fix = "\n".join(fix_lines(s["diagnosis"]))
     t = s["time_s"]
     return f"""# lbdu demo
 
@@ -208,13 +255,15 @@ Data: {s['data']}; test sequence `{s['test_sequence']}`, visual outage
 ## Filter against smoother, raw against learned
 
 {results_table(s['runs'])}
+{terms}
+
 ## Diagnosis of an undeclared effect
 
-Planted `{name}={value}` into the test IMU, declared nowhere. Accepted effects:
-{', '.join(s['diagnosis']['accepted']) or 'none'}. Top of the ranking:
-{top_lines}
+Planted `{name}` = {planted:+g} {unit} (every axis) into the test IMU, declared nowhere.
 
-Open-loop integration error on the held-out half, before and after the fitted fix:
+{fix}
+
+{OPEN_LOOP_TERMS} Before and after the fix, on the held-out half:
 
 | horizon | before | after |
 |---|---|---|
@@ -227,5 +276,5 @@ Full diagnosis: `diagnose/report.md`.
 {figs}
 
 Time: data {t['data_s']:.0f} s, training {t['train_s']:.0f} s, estimators
-{t['estimators_s']:.0f} s, diagnosis {t['diagnose_s']:.0f} s.
+{t['estimators_s']:.0f} s, diagnosis {t['diagnose_s']:.0f} s, figures {t['figures_s']:.0f} s.
 """

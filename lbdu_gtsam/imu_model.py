@@ -176,13 +176,17 @@ class LearnedBiasDynamics:
         f, F = self.rate(k, b)
         return b + f * dt, F
 
-    def trajectory(self, b0: np.ndarray, k0: int = 0, k1: int | None = None) -> np.ndarray:
-        """Biases (k1-k0+1, 6) at samples k0..k1 by Euler from ``b0`` (no Jacobians)."""
+    def trajectory(self, b0: np.ndarray, k0: int = 0, k1: int | None = None,
+                   progress: str | None = None) -> np.ndarray:
+        """Biases (k1-k0+1, 6) at samples k0..k1 by Euler from ``b0`` (no Jacobians).
+        ``progress``: name of a progress bar for a long roll (on a terminal only)."""
+        from lbdu_gtsam.progress import progress as bar
+
         k1 = len(self._f.pre0) - 1 if k1 is None else k1
         out = np.empty((k1 - k0 + 1, 6))
         b = np.asarray(b0, dtype=float)
         out[0] = b
-        for j, k in enumerate(range(k0, k1), 1):
+        for j, k in enumerate(bar(range(k0, k1), progress or "", disable=progress is None), 1):
             f, _ = self.rate(k, b, jac=False)
             b = b + f * self._dt[k]
             out[j] = b

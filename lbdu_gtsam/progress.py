@@ -7,6 +7,7 @@ runs and how far it got. :func:`step` names the steps of a multi-step command.
 
 from __future__ import annotations
 
+import multiprocessing
 import sys
 from collections.abc import Iterable
 
@@ -14,7 +15,11 @@ from tqdm import tqdm
 
 
 def on_terminal() -> bool:
-    """Whether stderr is an interactive terminal (False when closed or redirected)."""
+    """Whether stderr is an interactive terminal (False when closed or redirected), in the
+    main process: a pool's workers share the terminal, and their bars would garble the
+    parent's (``lbdu experiment`` shows its cells instead)."""
+    if multiprocessing.parent_process() is not None:
+        return False
     stream = sys.stderr
     try:
         return stream is not None and stream.isatty()

@@ -221,7 +221,8 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     _write_json(out / "timing.json", timing)
     _write_json(out / "run.json", {"config": config, "notes": notes, "diagnostics": diag})
     from lbdu_gtsam.eval.run_figures import write_for_run
-    write_for_run(problem.seq, result, out, unaligned=cfg.init == "gt", outage=cfg.outage)
+    write_for_run(problem.seq, result, out, unaligned=cfg.init == "gt", outage=cfg.outage,
+                  estimator=cfg.estimator)
     return result, metrics
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import multiprocessing
 import subprocess
 import sys
 
@@ -57,3 +58,18 @@ def test_a_redirected_lbdu_process_writes_no_bar(sim_dir, tmp_path):
                           str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert "keyframes" not in res.stderr and "\r" not in res.stderr
+
+
+def _bar_in_worker(_: int) -> bool:
+    sys.stderr = FakeTty()  # as if the worker's stderr were the shared terminal
+    return not progress(range(3), "x").disable
+
+
+def test_pool_workers_never_draw_over_the_parents_bar(monkeypatch):
+    """``lbdu experiment`` runs cells in worker processes that share the terminal."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    monkeypatch.setattr(sys, "stderr", FakeTty())
+    assert progress(range(3), "x").disable is False  # the parent draws
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+        assert list(pool.map(_bar_in_worker, [0])) == [False]

@@ -51,7 +51,8 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
         return c[:, :3], c[:, 3:]
     if mode == "learned":
         m = ode_measurements(model, seq.imu)
-        b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(m, seq.dataset))
+        b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(m, seq.dataset),
+                                                            progress="learned bias ODE")
         return m.gyro_radps - b[:, :3], m.accel_mps2 - b[:, 3:]
     raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
 

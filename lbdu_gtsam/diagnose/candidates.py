@@ -123,7 +123,7 @@ def _matrix(x: np.ndarray, col: int, entries) -> np.ndarray:
 
 @register
 class GyroScale(Candidate):
-    name, labels, unit = "gyro_scale", AXES, "1 (fraction)"
+    name, labels, unit = "gyro_scale", AXES, "fraction"
     doc = "gyro_i += s_i gyro_i"
 
     def directions(self, d: InputData) -> np.ndarray:
@@ -132,7 +132,7 @@ class GyroScale(Candidate):
 
 @register
 class AccelScale(Candidate):
-    name, labels, unit = "accel_scale", AXES, "1 (fraction)"
+    name, labels, unit = "accel_scale", AXES, "fraction"
     doc = "accel_i += s_i accel_i"
 
     def directions(self, d: InputData) -> np.ndarray:

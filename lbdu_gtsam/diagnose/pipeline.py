@@ -32,7 +32,8 @@ import numpy as np
 from lbdu_gtsam.diagnose import stats
 from lbdu_gtsam.diagnose.calibration import GRAVITY_TERM, ImuCalibration
 from lbdu_gtsam.diagnose.candidates import CANDIDATES
-from lbdu_gtsam.diagnose.regression import Selection, forward_select, nested_tests
+from lbdu_gtsam.diagnose.regression import (Selection, forward_select, joint_estimates,
+                                            nested_tests)
 from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, window_residuals,
                                            window_starts)
 from lbdu_gtsam.diagnose.trace import (TraceProblem, default_candidates, segment_biases,
@@ -250,8 +251,12 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
         held_out = [(s, int(s.imu.t_ns[h])) for s, h in zip(data, halves)]
         evaluated = "the second half of each --data sequence"
         split = f"fit on the first half of each --data sequence, evaluated on {evaluated}"
-    fit_sel = trace(fit_seqs, opts, model)[1]
-    calib = calibration_of(fit_sel)
+    fit_problem, fit_sel = trace(fit_seqs, opts, model)
+    # The fix is the accepted effects', their values fitted on the fitting data alone, so
+    # the held-out comparison tests values it never saw.
+    names = [t.name for t in sel.accepted]
+    calib = ImuCalibration([(n, theta) for n, (theta, _) in
+                            zip(names, joint_estimates(fit_problem.design, names))])
     after_seqs = [with_imu(s, calib) for s in eval_seqs]
     # Bias for the statistics: the nuisance only, so unexplained effects stay visible.
     bias_data = SegmentBias(problem, Selection(), opts.segment_s)

@@ -149,13 +149,21 @@ def forward_select(d: Design, alpha: float = 0.01, max_effects: int = 3) -> Sele
         base = np.c_[base, d.columns[best.name]]
         remaining.remove(best.name)
     # Final joint estimates of the accepted effects, each adjusted for the others.
-    if sel.accepted:
-        cols = [d.columns[t.name] for t in sel.accepted]
-        fit = hac_fit(d.y, np.c_[d.nuisance, *cols], d.group, d.series)
-        i = d.nuisance.shape[1]
-        for t, C in zip(sel.accepted, cols):
-            q = C.shape[1]
-            t.theta = fit.beta[i:i + q]
-            t.stderr = np.sqrt(np.maximum(np.diag(fit.cov[i:i + q, i:i + q]), 0.0))
-            i += q
+    for t, (theta, stderr) in zip(sel.accepted, joint_estimates(d, [t.name for t in sel.accepted])):
+        t.theta, t.stderr = theta, stderr
     return sel
+
+
+def joint_estimates(d: Design, names: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``(theta, stderr)`` of each named effect, fitted jointly with the nuisance and the
+    others (no selection: every name is kept)."""
+    if not names:
+        return []
+    cols = [d.columns[n] for n in names]
+    fit = hac_fit(d.y, np.c_[d.nuisance, *cols], d.group, d.series)
+    out, i = [], d.nuisance.shape[1]
+    for C in cols:
+        q = C.shape[1]
+        out.append((fit.beta[i:i + q], np.sqrt(np.maximum(np.diag(fit.cov[i:i + q, i:i + q]), 0.0))))
+        i += q
+    return out

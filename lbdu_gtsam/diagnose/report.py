@@ -10,8 +10,60 @@ import numpy as np
 from lbdu_gtsam.diagnose.pipeline import Diagnosis
 
 
-def _fmt_axes(row: dict) -> str:
-    return ", ".join(f"{a['axis']} {a['estimate']:.3g} ± {a['stderr']:.2g}" for a in row["axes"])
+# One line each: what the reports' metrics and modes mean.
+OPEN_LOOP_TERMS = (
+    "Open-loop AOE / APE: RMS orientation (deg) / position (m) error at the end of a "
+    "horizon of IMU-only integration started from the ground-truth state, over all "
+    "windows of that length.")
+VIO_TERMS = (
+    "VIO APE / AOE: RMSE of the position (m) / orientation (deg) error of a run after "
+    "SE(3) alignment; RPE: mean translation error (m) over 1 m segments of "
+    "ground-truth path.")
+MODE_TERMS = (
+    "Modes: raw = the raw IMU samples with a per-segment constant bias; linear = the "
+    "model's fitted Linear calibration A u + c; learned = the learned bias ODE and noise.")
+
+
+def display(value: np.ndarray | float, unit: str) -> tuple[np.ndarray, str]:
+    """A parameter in the unit a reader expects: a fraction as %, ``^2`` as a superscript."""
+    value = np.asarray(value, dtype=float)
+    if unit == "fraction":
+        return 100.0 * value, "%"
+    return value, unit.replace("^2", "²")
+
+
+def fmt_axes(row: dict) -> str:
+    """``x 1.02 ± 0.01, y ...`` of an effect row, in its display unit (no unit name)."""
+    return ", ".join(f"{a['axis']} {display(a['estimate'], row['unit'])[0]:.3g} ± "
+                     f"{display(a['stderr'], row['unit'])[0]:.2g}" for a in row["axes"])
+
+
+def fmt_effect(row: dict) -> str:
+    """``gyro_scale (x 1.02 ± 0.01, ... %)``."""
+    return f"{row['name']} ({fmt_axes(row)} {display(0.0, row['unit'])[1]})"
+
+
+def fmt_term(term: dict) -> str:
+    """``gyro_scale = [1, 0.98, 1.01] %``: one term of the fix."""
+    value, unit = display(term["value"], term["unit"])
+    return f"{term['name']} = [{', '.join(f'{x:.4g}' for x in np.atleast_1d(value))}] {unit}"
+
+
+def fix_lines(j: dict) -> list[str]:
+    """The accepted effects and the fix made of them, said once for both reports."""
+    accepted = ", ".join(fmt_effect(r) for r in j["accepted_joint"])
+    if not accepted:
+        return ["Accepted effects: none: no candidate is significant after Holm correction. "
+                "Fix: none."]
+    fix = j["fix"]
+    out = [f"Accepted effects (selected on all the data, joint estimates): {accepted}.", "",
+           f"Fix: the accepted effects, their values refitted on the fitting data alone "
+           f"({fix['fitted_on']}): " + ", ".join(fmt_term(t) for t in fix["terms"]) + "."]
+    alone = fix.get("fit_accepted")
+    if alone is not None and sorted(alone) != sorted(j["accepted"]):
+        out.append(f"(On the fitting data alone the selection would accept: "
+                   f"{', '.join(alone) or 'none'}.)")
+    return out
 
 
 def markdown(d: Diagnosis) -> str:
@@ -19,28 +71,26 @@ def markdown(d: Diagnosis) -> str:
     out = [f"# IMU residual diagnosis: {', '.join(j['data'])}", "",
            f"Model: {j['model']}. Method: {j['method']['rows']}; nuisance: "
            f"{j['method']['nuisance']}; {j['method']['test']} at alpha = {j['method']['alpha']}.",
+           "", f"- {MODE_TERMS}", f"- {OPEN_LOOP_TERMS}", f"- {VIO_TERMS}",
            "", "## Claims", ""] + [f"- {c}" for c in j["claims"]] + [
            "", "Ground-truth error is not part of the model's covariance, so a FAILS at short "
            "windows can be the reference's noise rather than the IMU's.", "",
-           "## Ranked effects (first step, nuisance only)", "",
-           "| rank | effect | estimate ± stderr (per axis) | unit | explained | p (Holm) | accepted |",
-           "|---|---|---|---|---|---|---|"]
-    for r in j["ranked_effects"]:
-        out.append(f"| {r['rank']} | {r['name']} | {_fmt_axes(r)} | {r['unit']} | "
-                   f"{r['explained_variance']:.3f} | {r['p_holm']:.2g} | "
-                   f"{'yes' if r['accepted'] else ''} |")
-    out += ["", "Accepted (joint estimates): " + (", ".join(
-        f"{r['name']} ({_fmt_axes(r)})" for r in j["accepted_joint"]) or
-        "none: no candidate is significant after Holm correction."), "",
-        "## Fix", "", f"{j['fix']['fitted_on']}. Terms: " + (", ".join(
-            f"{t['name']} = {np.round(t['value'], 6).tolist()} {t['unit']}"
-            for t in j["fix"]["terms"]) or "none") + ".", "",
-        "| sequence | horizon s | AOE before deg | AOE after deg | APE before m | APE after m |",
-        "|---|---|---|---|---|---|"]
+           "## Accepted effects and the fix", ""] + fix_lines(j) + [
+           "", "| sequence | horizon s | AOE before deg | AOE after deg | APE before m | APE after m |",
+           "|---|---|---|---|---|---|"]
     for e in j["before_after_open_loop"]:
         b, a = e["before"], e["after"]
         out.append(f"| {e['sequence']} | {e['horizon_s']:g} | {b['aoe_deg']:.4f} | "
                    f"{a['aoe_deg']:.4f} | {b['ape_m']:.4f} | {a['ape_m']:.4f} |")
+    out += ["", "## Ranked effects (first step: each candidate alone against the nuisance)", "",
+            "Correlated candidates rank high together; forward selection keeps the ones that "
+            "stay significant given those already accepted.", "",
+            "| rank | effect | estimate ± stderr (per axis) | unit | explained | p (Holm) | accepted |",
+            "|---|---|---|---|---|---|---|"]
+    for r in j["ranked_effects"]:
+        out.append(f"| {r['rank']} | {r['name']} | {fmt_axes(r)} | {display(0.0, r['unit'])[1]} | "
+                   f"{r['explained_variance']:.3f} | {r['p_holm']:.2g} | "
+                   f"{'yes' if r['accepted'] else ''} |")
     out += [""] + _vio_fix(j["before_after_vio"]) + [""] + _vio(j["vio"]) + [
             "", "## Residual statistics (nuisance bias removed)", "",
             "| window s | block | chi2/dof | verdict | Ljung-Box p (x,y,z) | rms (x,y,z) |",
@@ -51,6 +101,7 @@ def markdown(d: Diagnosis) -> str:
             rms = ", ".join(f"{a['rms']:.3g}" for a in b["axes"])
             out.append(f"| {st['window_s']:g} | e_{name} | {b['chi2_per_dof']:.3g} | "
                        f"{b['verdict']} | {lb} | {rms} |")
+    out += ["", "## Figures", ""] + [f"![{Path(n).stem}]({n})" for n in j.get("plots", [])]
     return "\n".join(out) + "\n"
 
 
@@ -136,11 +187,14 @@ def _vio(v: dict | str) -> list[str]:
     return out
 
 
+# Each residual row (e_R, e_p at a window point) is divided by the robust (MAD) scale of
+# its nuisance-only residual (lbdu_gtsam.diagnose.trace), so radians and metres weigh alike.
+ROW_UNIT = "robust σ of the row"
+
+
 def plots(d: Diagnosis, out: Path) -> list[str]:
     """Residual against the fitted contribution of each accepted effect (weighted rows)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     des = d.problem.design
     names = []
@@ -149,16 +203,19 @@ def plots(d: Diagnosis, out: Path) -> list[str]:
     for t in d.selection.accepted:
         X = des.columns[t.name]
         contrib = X @ t.theta
-        fig, ax = plt.subplots(figsize=(5, 4))
-        ax.plot(contrib, e0, ".", ms=2, alpha=0.4, label="before (nuisance only)")
-        ax.plot(contrib, e0 - contrib, ".", ms=2, alpha=0.4, label="after removing the effect")
-        ax.set_xlabel(f"{t.name}: fitted contribution (scaled rows)")
-        ax.set_ylabel("residual (scaled rows)")
-        ax.legend()
+        fig = Figure(figsize=(5.5, 4.4))
+        ax = fig.add_subplot()
+        ax.plot(contrib, e0, ".", ms=2, alpha=0.4, label="before: nuisance removed")
+        ax.plot(contrib, e0 - contrib, ".", ms=2, alpha=0.4, label="after: effect removed too")
+        ax.set_xlabel(f"fitted {t.name} contribution ({ROW_UNIT})")
+        ax.set_ylabel(f"residual ({ROW_UNIT})")
+        ax.set_title(f"{t.name}: residual against its fitted contribution\n"
+                     "(slope 1 before, flat after: the effect explains it)", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
         fig.tight_layout()
         name = f"residual_vs_{t.name}.png"
         fig.savefig(out / name, dpi=100)
-        plt.close(fig)
         names.append(name)
     return names
 
