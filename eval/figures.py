@@ -72,17 +72,17 @@ def trajectory_xy(gt_xy: np.ndarray, est: Mapping[str, tuple[np.ndarray, np.ndar
 def trajectory_xy_panels(gt_xy: np.ndarray, est: Mapping[str, tuple[np.ndarray, np.ndarray]],
                          stem: Path, *, outage: tuple[float, float] | None = None,
                          title: str = "") -> list[Path]:
-    """One panel per estimate ``{label: (t_s, p_xy)}`` (two columns, shared axes), each over
-    the ground truth, with the estimate's outage segment ``(start_s, duration_s)`` thick."""
+    """One panel per estimate ``{label: (t_s, p_xy)}`` (two columns), each over the ground
+    truth, with the estimate's outage segment ``(start_s, duration_s)`` thick. Each panel
+    has its own scale: one diverged estimate does not shrink the others to a dot."""
     n = len(est)
     cols = min(2, n)
     rows = -(-n // cols)
-    # Panels shaped like the data (equal axes), so a long, narrow path wastes no space.
-    pts = np.vstack([gt_xy] + [xy for _, xy in est.values()])
-    extent = np.ptp(pts, axis=0)
+    # Panels shaped like the ground truth (equal axes): a long, narrow path wastes no space.
+    extent = np.ptp(gt_xy, axis=0)
     panel_h = float(np.clip(4.0 * extent[1] / max(extent[0], 1e-9) + 0.7, 2.0, 5.0))
     fig = _figure(4.2 * cols, panel_h * rows + 0.5)
-    axes = fig.subplots(rows, cols, sharex=True, sharey=True, squeeze=False)
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax, (label, (t, xy)) in zip(axes.flat, est.items()):
         ax.plot(gt_xy[:, 0], gt_xy[:, 1], color="k", lw=0.9, label="ground truth")
         ax.plot(xy[:, 0], xy[:, 1], color="C0", lw=0.9, label="estimate")
@@ -91,14 +91,12 @@ def trajectory_xy_panels(gt_xy: np.ndarray, est: Mapping[str, tuple[np.ndarray, 
             ax.plot(xy[m, 0], xy[m, 1], color="C3", lw=2.5,
                     label=f"estimate in the outage ({outage[0]:g}-{outage[0] + outage[1]:g} s)")
         ax.set_title(label, fontsize=9)
-        ax.set_aspect("equal", adjustable="box")
+        ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
     for ax in axes.flat[n:]:
         ax.set_visible(False)
-    for ax in axes[-1]:
-        ax.set_xlabel("x (m)")
-    for ax in axes[:, 0]:
-        ax.set_ylabel("y (m)")
     axes[0, 0].legend(frameon=False, fontsize=7)
     fig.suptitle(title, fontsize=10)
     return save(fig, stem)
