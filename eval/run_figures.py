@@ -34,8 +34,8 @@ AXES = "xyz"
 @dataclass(frozen=True)
 class RunView:
     """What both figures draw: the associated, aligned pair on a clock ``t_s`` (s from
-    ``t0_ns``), the whole ground-truth path, and per-row ``sigma`` (M,6) =
-    [sigma_theta rad, sigma_p m] or None."""
+    ``t0_ns``), the ground-truth path ``gt_p_WB`` over the estimate's span, and per-row
+    ``sigma`` (M,6) = [sigma_theta rad, sigma_p m] or None."""
 
     pair: AlignedPair
     t_s: np.ndarray

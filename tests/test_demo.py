@@ -53,6 +53,8 @@ def test_quick_demo_runs_every_step_and_finds_the_undeclared_effect(tmp_path, mo
     # The planted gyro scale (applied in memory, declared nowhere) is found and sized.
     accepted = s["diagnosis"]["accepted"]
     assert PLANTED_EFFECT[0] in accepted
+    # The fix is made of the accepted effects (not of a re-selection on the fitting half).
+    assert [t["name"] for t in s["diagnosis"]["fix"]["terms"]] == accepted
     top = s["diagnosis"]["accepted_joint"][0]
     assert top["name"] == PLANTED_EFFECT[0]
     est = np.array([a["estimate"] for a in top["axes"]])
