@@ -10,7 +10,8 @@ Outputs in the run folder: ``trajectory.tum`` (estimates at the camera stamps),
 ``cov_diag.npy`` ((M,15) error-state variances at the same stamps), ``bias.npy``
 ((M,6) estimated [b_g rad/s, b_a m/s^2] at the same stamps), ``timing.json``
 ``run.json`` (the resolved config, the sequence and what was chosen) and
-``config.yaml`` (the same config as a ``--config`` file: :mod:`lbdu_gtsam.config`).
+``config.yaml`` (the same config as a ``--config`` file: :mod:`lbdu_gtsam.config`) and,
+with a ground truth, ``trajectory.png`` and ``errors.png`` (:mod:`lbdu_gtsam.eval.run_figures`).
 
 ``metrics.json`` also says whether the run diverged (:mod:`lbdu_gtsam.health`:
 ``diverged``, ``divergence``, ``resets``, ``bridged_imu_gaps``, ``vision_end_s``,
@@ -249,6 +250,9 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     _write_json(out / "timing.json", timing)
     _write_json(out / "run.json", {"config": config, "notes": notes, "diagnostics": diag})
     write_config(out / "config.yaml", config)
+    from lbdu_gtsam.eval.run_figures import write_for_run
+    write_for_run(problem.seq, result, out, unaligned=cfg.init == "gt", outage=cfg.outage,
+                  estimator=cfg.estimator)
     return result, metrics
 
 

@@ -51,7 +51,8 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
             c = model.linear(u).double().numpy()
         return c[:, :3], c[:, 3:]
     m = ode_measurements(model, seq.imu)   # learned
-    b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(m, seq.dataset))
+    b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(m, seq.dataset),
+                                                        progress="learned bias ODE")
     return m.gyro_radps - b[:, :3], m.accel_mps2 - b[:, 3:]
 
 

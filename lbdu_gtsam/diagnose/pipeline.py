@@ -32,11 +32,13 @@ import numpy as np
 from lbdu_gtsam.diagnose import stats
 from lbdu_gtsam.diagnose.calibration import GRAVITY_TERM, ImuCalibration
 from lbdu_gtsam.diagnose.candidates import CANDIDATES
-from lbdu_gtsam.diagnose.regression import Selection, forward_select, nested_tests
+from lbdu_gtsam.diagnose.regression import (Selection, forward_select, joint_estimates,
+                                            nested_tests)
 from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, window_residuals,
                                            window_starts)
 from lbdu_gtsam.diagnose.trace import (TraceProblem, default_candidates, segment_biases,
                                        seq_windows, stack)
+from lbdu_gtsam.progress import progress
 from lbdu_gtsam.types import GRAVITY_MPS2, Sequence
 
 if TYPE_CHECKING:
@@ -83,7 +85,7 @@ def trace(seqs: list[Sequence], opts: Options = Options(), model: ModelFactory =
     (m/s^2) the magnitude the residuals integrate with."""
     cands = default_candidates(None if opts.candidates is None else list(opts.candidates))
     wins = [seq_windows(s, model(s), _steps(s, opts.trace_window_s), opts.segment_s, cands,
-                        gravity=gravity) for s in seqs]
+                        gravity=gravity) for s in progress(seqs, "diagnose: trace", unit="seq")]
     problem = stack(wins, cands)
     return problem, forward_select(problem.design, opts.alpha, opts.max_effects)
 
@@ -235,8 +237,12 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
     accepted = {t.name for t in sel.accepted}
     first = sel.tests[0] if sel.tests else []
     split = _split(data, train)
-    fit_sel = trace(split.fit, opts, model)[1]
-    calib = calibration_of(fit_sel)
+    fit_problem, fit_sel = trace(split.fit, opts, model)
+    # The fix is the accepted effects', their values fitted on the fitting data alone, so
+    # the held-out comparison tests values it never saw.
+    names = [t.name for t in sel.accepted]
+    calib = ImuCalibration([(n, theta) for n, (theta, _) in
+                            zip(names, joint_estimates(fit_problem.design, names))])
     before_after, after_tests = _evaluate_fix(split.evaluate, calib, opts, model)
     # Bias for the statistics: the nuisance only, so unexplained effects stay visible.
     bias_data = SegmentBias(problem, Selection(), opts.segment_s)

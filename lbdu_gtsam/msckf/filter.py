@@ -30,6 +30,7 @@ from lbdu_gtsam.imu_gaps import ImuGap, bridge_psd
 from lbdu_gtsam.msckf import update as upd
 from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise, transition
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
+from lbdu_gtsam.progress import progress
 from lbdu_gtsam.types import seconds
 from lbdu_gtsam.vision.motion import RestOptions, at_rest
 from lbdu_gtsam.vision.rig import EstimatorCamera
@@ -305,7 +306,7 @@ class _Run:
         t_start = time.perf_counter()
         out = _Outputs(self.opts.store_cov)
         stopped = None
-        for fi, t_c in self.frames:
+        for fi, t_c in progress(self.frames, "msckf: frames", unit="frame"):
             stopped = self.frame(fi, t_c)
             if stopped is not None:
                 break

@@ -40,6 +40,7 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, Reset
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
+from lbdu_gtsam.progress import progress
 from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, NormalizedCamera,
                                        implausible_state, keyframe_schedule, nav_from_state,
                                        prior_factors, resolve_imu_factor, rest_factors,
@@ -118,7 +119,7 @@ class FixedLagVio:
         except RuntimeError as e:  # nothing to restart from: the run cannot begin
             raise DataError("smoother", f"the first window (t = {self.kf_s[0]:.2f} s) failed: "
                             f"{_one_line(e)}") from None
-        for n in range(1, len(self.kf_t)):
+        for n in progress(range(1, len(self.kf_t)), "smoother: keyframes", unit="kf"):
             self.step(n)
         self._snapshot_window()
         return self._result(time.perf_counter() - t_start)

@@ -40,7 +40,7 @@ from lbdu_gtsam.factors.interval import DEFAULT_REROLL, ImuInterval
 from lbdu_gtsam.factors.learned_imu import learned_imu_factor
 from lbdu_gtsam.factors.neural_bias import neural_bias_factor
 from lbdu_gtsam.factors.preintegration import (combined_params, from_gtsam_bias, imu_params,
-                                               imu_segments, preintegrate, to_gtsam_bias,
+                                               imu_segments, preintegrate,
                                                to_gtsam_order)
 from lbdu_gtsam.imu_gaps import bridge_psd
 from lbdu_gtsam.imu_model import BoundImuModel, RandomWalkBias
