@@ -36,6 +36,7 @@ the stage/epoch counters.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -331,6 +332,22 @@ def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
         c.copy_(theta[9:])
 
 
+@dataclass
+class _Run:
+    """What every stage and epoch of one :func:`train` call shares."""
+
+    seqs: list[TrainSeq]
+    preset: Preset
+    model: ImuModel
+    gt_log_var: torch.nn.Parameter
+    ckpt_path: Path
+    seed: int
+    progress: bool
+    stop_after_epochs: int | None
+    state: dict
+    seqs_u: list[torch.Tensor]
+
+
 def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], preset: Preset,
           noise: ImuNoise, dataset: str, seed: int = 0, resume: bool = False,
           progress: bool = True, stop_after_epochs: int | None = None,
@@ -344,82 +361,27 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     and Linear weights start this run (e.g. to retrain only ``stages=['noise']``).
     ``ode_input``: what the bias is subtracted from (:mod:`lbdu_gtsam.models`).
     """
-    from tqdm import tqdm
-
-    from lbdu_gtsam.progress import progress as progress_bar
-
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path = run_dir / CHECKPOINT
     torch.manual_seed(seed)
     model = new_model(seqs, preset, noise, dataset, ode_input)
     dtype = model.cfg.torch_dtype
     gt_log_var = torch.nn.Parameter(torch.tensor(GT_LOG_VAR0, dtype=dtype))
     if init is not None:
         _load_bias_stages(model, Path(init))
-    state = {"stage": 0, "epoch": 0, "done": 0, "history": []}
-    opt_state = None
+    ckpt_path = run_dir / CHECKPOINT
+    state, opt_state = ({"stage": 0, "epoch": 0, "done": 0, "history": []}, None)
     if resume and ckpt_path.is_file():
-        ck = torch.load(ckpt_path, weights_only=True)
-        model.load_state_dict(ck["model"])
-        if "gt_log_var" in ck:  # checkpoints before the floor start it at GT_LOG_VAR0
-            with torch.no_grad():
-                gt_log_var.copy_(ck["gt_log_var"])
-        state = {k: ck[k] for k in ("stage", "epoch", "done", "history")}
-        opt_state = ck["optim"]
-    seqs_u = [torch.as_tensor(q.u, dtype=dtype) for q in seqs]
+        state, opt_state = _resume(ckpt_path, model, gt_log_var)
+    r = _Run(seqs, preset, model, gt_log_var, ckpt_path, seed, progress, stop_after_epochs,
+             state, [torch.as_tensor(q.u, dtype=dtype) for q in seqs])
     meta = {"preset": asdict(preset), "seed": seed, "stages": stages,
             "sequences": [q.name for q in seqs], "b0_rule": "training.data.initial_bias",
             **({"init": str(init)} if init is not None else {}), **(meta or {})}
     for si in range(state["stage"], len(stages)):
-        stage = stages[si]
-        if stage not in STAGES:
-            raise ValueError(f"unknown stage {stage!r}; known: {STAGES}")
-        n, L, per_batch, epochs = stage_shape(stage, preset)
-        ch = make_chunks(seqs, L, n, dtype)
-        opts = _optimizers(model, stage, preset, gt_log_var)
-        if opt_state is not None:
-            for k, o in opts.items():
-                if k in opt_state:
-                    o.load_state_dict(opt_state[k])
-            opt_state = None
-        if stage != "noise" and state["epoch"] == 0:
-            # Before the ODE: with ode_input 'linear' it is trained on the calibrated
-            # measurements. (A resumed stage has the fit in its checkpoint.)
-            fit_linear(model, stage, ch, n)
-        traj = None
-        for epoch in range(state["epoch"], epochs):
-            if stop_after_epochs is not None and state["done"] >= stop_after_epochs:
-                return model
-            if traj is None or stage != "noise":
-                # all halves at the stage's start (its Linear fit moved b0), then the trained one
-                traj = (rolled_bias(model, seqs) if traj is None
-                        else rolled_bias(model, seqs, (TRAINED_HALF[stage],), traj))
-                b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
-                                          dtype=dtype)
-                b_frozen = frozen_bias(model, stage, ch.s, ch.dt, b_start)
-            g = torch.Generator().manual_seed(seed * 1_000_003 + si * 10_007 + epoch)
-            perm = torch.randperm(len(ch.seq), generator=g)
-            sums: dict[str, float] = {}
-            bar = progress_bar(perm.split(per_batch), f"train {stage} epoch {epoch + 1}/{epochs}",
-                               unit="batch", disable=not progress)
-            for idx in bar:
-                ls = _stage_step(model, stage, preset, ch, idx, b_start[idx], seqs_u, gt_log_var,
-                                 b_frozen[idx])
-                for k, o in opts.items():
-                    o.zero_grad()
-                    ls[k].backward()
-                    o.step()
-                    sums[k] = sums.get(k, 0.0) + float(ls[k].detach()) * len(idx)
-                bar.set_postfix({k: f"{float(v.detach()):.3e}" for k, v in ls.items()})
-            rec = {"stage": stage, "epoch": epoch + 1,
-                   **{k: v / len(ch.seq) for k, v in sums.items()}}
-            state["history"].append(rec)
-            if progress:
-                tqdm.write(" ".join(f"{k}={v:.4e}" if isinstance(v, float) else f"{k}={v}"
-                                    for k, v in rec.items()))
-            state["epoch"], state["done"] = epoch + 1, state["done"] + 1
-            _checkpoint(ckpt_path, model, opts, state, gt_log_var)
+        if not _train_stage(r, si, stages[si], opt_state):
+            return model  # stopped after stop_after_epochs
+        opt_state = None
         state["stage"], state["epoch"] = si + 1, 0
         floor = {"gt_noise_sigma": dict(zip(("phi", "v", "p"), torch.exp(0.5 * gt_log_var.detach())
                                             .view(3, 3).tolist()))} if "noise" in stages[:si + 1] else {}
@@ -427,6 +389,80 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
                                     "history": state["history"], **floor})
         _checkpoint(ckpt_path, model, {}, state, gt_log_var)
     return model
+
+
+def _resume(ckpt_path: Path, model: ImuModel, gt_log_var: torch.Tensor) -> tuple[dict, dict]:
+    """Load the checkpoint into ``model`` and the GT floor; the counters and optimizer state."""
+    ck = torch.load(ckpt_path, weights_only=True)
+    model.load_state_dict(ck["model"])
+    if "gt_log_var" in ck:  # checkpoints before the floor start it at GT_LOG_VAR0
+        with torch.no_grad():
+            gt_log_var.copy_(ck["gt_log_var"])
+    return {k: ck[k] for k in ("stage", "epoch", "done", "history")}, ck["optim"]
+
+
+def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
+    """The remaining epochs of stage ``si``; False if stopped by ``stop_after_epochs``."""
+    if stage not in STAGES:
+        raise ValueError(f"unknown stage {stage!r}; known: {STAGES}")
+    model, state = r.model, r.state
+    n, L, per_batch, epochs = stage_shape(stage, r.preset)
+    ch = make_chunks(r.seqs, L, n, model.cfg.torch_dtype)
+    opts = _optimizers(model, stage, r.preset, r.gt_log_var)
+    for k, o in opts.items():
+        if opt_state is not None and k in opt_state:
+            o.load_state_dict(opt_state[k])
+    if stage != "noise" and state["epoch"] == 0:
+        # Before the ODE: with ode_input 'linear' it is trained on the calibrated
+        # measurements. (A resumed stage has the fit in its checkpoint.)
+        fit_linear(model, stage, ch, n)
+    traj = None
+    for epoch in range(state["epoch"], epochs):
+        if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:
+            return False
+        if traj is None or stage != "noise":
+            # all halves at the stage's start (its Linear fit moved b0), then the trained one
+            traj = (rolled_bias(model, r.seqs) if traj is None
+                    else rolled_bias(model, r.seqs, (TRAINED_HALF[stage],), traj))
+            b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
+                                      dtype=model.cfg.torch_dtype)
+            b_frozen = frozen_bias(model, stage, ch.s, ch.dt, b_start)
+        _epoch(r, si, stage, epoch, ch, opts, b_start, b_frozen)
+    return True
+
+
+def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
+           opts: dict[str, torch.optim.Optimizer], b_start: torch.Tensor,
+           b_frozen: torch.Tensor) -> None:
+    """One pass over the stage's chunks in a shuffle seeded by (seed, stage, epoch);
+    records the mean losses and writes the checkpoint."""
+    from tqdm import tqdm
+
+    from lbdu_gtsam.progress import on_terminal, progress as progress_bar
+
+    _, _, per_batch, epochs = stage_shape(stage, r.preset)
+    g = torch.Generator().manual_seed(r.seed * 1_000_003 + si * 10_007 + epoch)
+    perm = torch.randperm(len(ch.seq), generator=g)
+    sums: dict[str, float] = {}
+    bar = progress_bar(perm.split(per_batch), f"train {stage} epoch {epoch + 1}/{epochs}",
+                       unit="batch", disable=not r.progress)
+    for idx in bar:
+        ls = _stage_step(r.model, stage, r.preset, ch, idx, b_start[idx], r.seqs_u, r.gt_log_var,
+                         b_frozen[idx])
+        for k, o in opts.items():
+            o.zero_grad()
+            ls[k].backward()
+            o.step()
+            sums[k] = sums.get(k, 0.0) + float(ls[k].detach()) * len(idx)
+        bar.set_postfix({k: f"{float(v.detach()):.3e}" for k, v in ls.items()})
+    rec = {"stage": stage, "epoch": epoch + 1, **{k: v / len(ch.seq) for k, v in sums.items()}}
+    state = r.state
+    state["history"].append(rec)
+    if r.progress and on_terminal():  # the losses are in the model's meta.history too
+        tqdm.write(" ".join(f"{k}={v:.4e}" if isinstance(v, float) else f"{k}={v}"
+                            for k, v in rec.items()), file=sys.stderr)
+    state["epoch"], state["done"] = epoch + 1, state["done"] + 1
+    _checkpoint(r.ckpt_path, r.model, opts, state, r.gt_log_var)
 
 
 def _load_bias_stages(model: ImuModel, init: Path) -> None:
