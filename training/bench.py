@@ -96,28 +96,32 @@ def _reference_rolled_bias(model, seqs: list) -> list[np.ndarray]:
 
 
 def _epoch_start(model, seqs: list, stage: str, ch, reference: bool, preset):
-    """What an epoch in the middle of a stage computes before its steps, and its CPU
-    and wall seconds: the re-rolled start biases (the reference: the numpy loop, both
-    halves; the default: the trained half, the other one rolled at the stage's start)
-    and, default kernels, the frozen halves of every chunk (the reference rolled them
-    in each step). Stage 3 rolls once per stage: its cost is divided by its epochs."""
+    """What training computes before an epoch's steps, and its wall and CPU seconds per
+    epoch: the re-rolled start biases and the frozen halves of every chunk.
+
+    The reference re-rolled both halves by the numpy loop every epoch (stage 3: once)
+    and the frozen halves in every step. The default rolls all halves and the frozen
+    halves' chunks once per stage, then the trained half each epoch."""
     import torch
 
     from lbdu_gtsam.training import trainer
 
+    epochs = trainer.stage_shape(stage, preset)[3]
     w0, c0 = time.perf_counter(), time.process_time()
-    if reference:
-        traj = _reference_rolled_bias(model, seqs)
-    else:
-        traj = trainer.rolled_bias(model, seqs)
-        if stage != "noise":
-            w0, c0 = time.perf_counter(), time.process_time()  # the stage start is not per epoch
-            traj = trainer.rolled_bias(model, seqs, (trainer.TRAINED_HALF[stage],), traj)
+    traj = (_reference_rolled_bias if reference else trainer.rolled_bias)(model, seqs)
     b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
                               dtype=model.cfg.torch_dtype)
-    b_frozen = None if reference else trainer.frozen_bias(model, stage, ch.s, ch.dt, b_start)
-    per = 1 / trainer.stage_shape(stage, preset)[3] if stage == "noise" else 1.0
-    return b_start, b_frozen, (time.perf_counter() - w0) * per, (time.process_time() - c0) * per
+    b_frozen = None if reference else trainer.frozen_bias(model, stage, ch.s, ch.dt, b_start,
+                                                          trainer.REROLL_KERNELS)
+    w_stage, c_stage = time.perf_counter() - w0, time.process_time() - c0
+    if reference and stage != "noise":
+        return b_start, b_frozen, w_stage, c_stage
+    w_epoch = c_epoch = 0.0
+    if stage != "noise":
+        w0, c0 = time.perf_counter(), time.process_time()
+        trainer.rolled_bias(model, seqs, (trainer.TRAINED_HALF[stage],), traj)
+        w_epoch, c_epoch = time.perf_counter() - w0, time.process_time() - c0
+    return b_start, b_frozen, w_epoch + w_stage / epochs, c_epoch + c_stage / epochs
 
 
 def time_stage(model, seqs: list, stage: str, preset, kernels, steps: int

@@ -421,12 +421,16 @@ def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
         if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:
             return False
         if traj is None or stage != "noise":
-            # all halves at the stage's start (its Linear fit moved b0), then the trained one
-            traj = (rolled_bias(model, r.seqs) if traj is None
+            # All halves at the stage's start (its Linear fit moved b0), then only the
+            # trained one: the frozen halves' start biases, and so their rollouts over
+            # the chunks, stay as they were for the whole stage.
+            first = traj is None
+            traj = (rolled_bias(model, r.seqs) if first
                     else rolled_bias(model, r.seqs, (TRAINED_HALF[stage],), traj))
             b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
                                       dtype=model.cfg.torch_dtype)
-            b_frozen = frozen_bias(model, stage, ch.s, ch.dt, b_start)
+            if first:
+                b_frozen = frozen_bias(model, stage, ch.s, ch.dt, b_start, REROLL_KERNELS)
         _epoch(r, si, stage, epoch, ch, opts, b_start, b_frozen)
     return True
 
