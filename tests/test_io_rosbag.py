@@ -239,3 +239,12 @@ def test_bad_bag_imu_and_camera(tmp_path: Path, kw: dict, match: str) -> None:
     _camera_bag(tmp_path / "bad", **kw)
     with pytest.raises(DataError, match=match):
         load_bag(tmp_path / "bad")
+
+
+def test_bag_notes_name_the_real_flags(data_root):
+    """`lbdu info` on a bag advises command-line flags, never Python argument names."""
+    bags = sorted(data_root.rglob("*.bag"))
+    assert bags, "the shared data holds one real ROS1 bag"
+    notes = " ".join(load_bag(bags[0]).notes)
+    assert "=" not in notes.replace("==", "")
+    assert "noise: bags carry no noise densities" in notes

@@ -200,7 +200,7 @@ def _read_gt(reader: Any, conn: Any, path: Path, notes: list[str]) -> GroundTrut
     children = {r[4] for r in rows}
     if len(children) > 1:
         raise DataError(path, f"TFMessage with several child frames {sorted(children)}; "
-                        "expected one (pass gt_topic= of a single-pose topic)", field=conn.topic)
+                        "expected one (choose a single-pose topic with --gt-topic)", field=conn.topic)
     t_ns = np.asarray([r[0] for r in rows], dtype=np.int64)
     _check_stamps(t_ns, path, conn.topic)
     p = np.stack([r[1] for r in rows])
@@ -358,7 +358,7 @@ def load_bag(path: str | Path, *, imu_topic: str | None = None, image_topic: str
         if gt_conn is None:
             odom = [c.topic for c in reader.connections if c.msgtype == "nav_msgs/msg/Odometry"]
             notes.append("no ground truth" + (f" (odometry {', '.join(odom)} not taken as ground "
-                                              "truth; pass gt_topic= to use it)" if odom else ""))
+                                              "truth; choose it with --gt-topic)" if odom else ""))
         cam_t, image_paths, calib = _read_camera(
             reader, path, image_topic, Path(image_dir) if image_dir is not None else None,
             imu_frame, notes)
@@ -367,7 +367,7 @@ def load_bag(path: str | Path, *, imu_topic: str | None = None, image_topic: str
         notes.insert(1, f"ground truth: {gt_conn.topic} ({gt_conn.msgtype})")
     if noise is None:
         noise = EUROC_NOISE
-        notes.append("noise: bags carry no noise densities; using the EuRoC table (pass noise=)")
+        notes.append("noise: bags carry no noise densities; shown: the EuRoC table's")
     name = path.stem if path.is_file() else path.name
     return Sequence(name=name, path=path, imu=imu, noise=noise, gt=gt, cam_t_ns=cam_t,
                     image_paths=image_paths, calib=calib, dataset="bag", notes=notes,
