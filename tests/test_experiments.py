@@ -275,7 +275,7 @@ def _gyro_rate_figures(rows: Rows) -> list[Path]:
     for c, _ in rows.rows:
         s = rows.series(c)
         ax.plot(s["t_s"], s["w"], label=c.sequence)
-    return figures.save(fig, rows.dir / "figures" / "gyro_rate")
+    return figures.save(fig, rows.fig_dir / "gyro_rate")
 
 
 @pytest.fixture
