@@ -60,9 +60,11 @@ class BiasMode(Choice):
 
 
 class NoiseMode(Choice):
-    """'fixed': datasheet noise densities; 'learned': the learned uncertainty model."""
+    """'fixed': datasheet noise densities; 'learned': the learned uncertainty model;
+    'tuned': the 12 constants fitted on the train split (:mod:`lbdu_gtsam.tuned_noise`)."""
     FIXED = "fixed"
     LEARNED = "learned"
+    TUNED = "tuned"
 
 
 class InitMode(Choice):

@@ -9,8 +9,8 @@ per-sample inputs so the estimators' inner loops do no model bookkeeping.
   ``f = 0``.
 - Noise: ``noise_psd`` (N,6), per-sample continuous-time densities squared,
   gyro (rad/s)^2/Hz then accel (m/s^2)^2/Hz. Discrete covariance is ``psd / dt``.
-- ``bias_walk_psd`` (6,): the fixed bias diffusion, (rad/s^2)^2/Hz and (m/s^3)^2/Hz,
-  kept in every mode.
+- ``bias_walk_psd`` (6,): the bias diffusion, (rad/s^2)^2/Hz and (m/s^3)^2/Hz: the
+  datasheet's, or the tuned constants' with ``noise='tuned'``.
 
 The learned implementations (neural ODE, uncertainty network of
 ``lbdu_gtsam.models``) plug in through :class:`LearnedBiasDynamics` and
@@ -221,11 +221,13 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
     """Bind a model to one sequence.
 
     ``bias``: 'raw' (random walk, f = 0) or 'learned' (the ODE); ``noise``: 'fixed'
-    (datasheet ``noise_params``) or 'learned' (the uncertainty net). ``model`` is a
-    model directory (``lbdu train``) or a loaded :class:`~lbdu_gtsam.models.ImuModel`;
-    it may be None only for 'raw' + 'fixed'. The bias diffusion stays at the
-    datasheet value in every mode. With the learned bias, the bound ``imu`` is
-    :func:`ode_measurements` (the ODE still reads the raw samples' spline).
+    (datasheet ``noise_params``), 'learned' (the uncertainty net) or 'tuned' (the
+    model directory's fitted constants, :mod:`lbdu_gtsam.tuned_noise`). ``model`` is a
+    model directory (``lbdu train``) or a loaded :class:`~lbdu_gtsam.models.ImuModel`
+    (for 'tuned' one with a ``tuned_noise`` attribute); it may be None only for 'raw' +
+    'fixed'. The bias diffusion is the datasheet value except with 'tuned', whose walk
+    densities it is. With the learned bias, the bound ``imu`` is :func:`ode_measurements`
+    (the ODE still reads the raw samples' spline).
     """
     from lbdu_gtsam.choices import BiasMode, NoiseMode
 
@@ -234,10 +236,28 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
         return bind_raw(imu, noise_params)
     if model is None:
         raise ValueError(f"bias={bias!r}, noise={noise!r} needs a model directory")
+    tuned = _tuned_noise(model) if noise == "tuned" else None
     if isinstance(model, (str, Path)):
         from lbdu_gtsam.model_dir import load_model
         model = load_model(model)
     dyn = LearnedBiasDynamics(model, imu) if bias == "learned" else RandomWalkBias()
-    psd = learned_noise_psd(model, imu) if noise == "learned" else fixed_noise_psd(noise_params, len(imu))
+    if tuned is not None:
+        psd, walk = np.tile(tuned.white_psd, (len(imu), 1)), tuned.walk_psd
+    else:
+        psd = (learned_noise_psd(model, imu) if noise == "learned"
+               else fixed_noise_psd(noise_params, len(imu)))
+        walk = bias_walk_psd(noise_params)
     meas = ode_measurements(model, imu) if bias == "learned" else imu
-    return BoundImuModel(meas, dyn, psd, bias_walk_psd(noise_params))
+    return BoundImuModel(meas, dyn, psd, walk)
+
+
+def _tuned_noise(model: "str | Path | ImuModel"):
+    """The :class:`~lbdu_gtsam.tuned_noise.TunedNoise` of a model directory or model."""
+    from lbdu_gtsam.tuned_noise import read_tuned_noise
+
+    if isinstance(model, (str, Path)):
+        return read_tuned_noise(model)
+    tuned = getattr(model, "tuned_noise", None)
+    if tuned is None:
+        raise ValueError("noise='tuned' needs a model with tuned noise (lbdu train --stages tuned)")
+    return tuned

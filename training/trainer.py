@@ -47,10 +47,11 @@ from lbdu_gtsam.imu_model import ode_measurements
 from lbdu_gtsam.model_dir import save_model
 from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels, RolloutScheme
 from lbdu_gtsam.types import ImuNoise
-from lbdu_gtsam.training import losses
+from lbdu_gtsam.training import horizons, losses
 from lbdu_gtsam.training.data import TrainSeq, initial_bias, input_stats
 
 STAGES = ("gyro", "accel", "noise")
+TUNED = "tuned"   # a closed fit after the gradient stages (:func:`fit_tuned`), no epochs
 CHECKPOINT = "checkpoint.pt"
 
 
@@ -79,6 +80,8 @@ RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
 # Start of the GT floor's log-variances [phi, v, p]: mocap-grade errors of 1 mrad,
 # 1 cm/s, 1 mm; learned from there in stage 3.
 GT_LOG_VAR0 = tuple(2 * np.log(np.repeat([1e-3, 1e-2, 1e-3], 3)))
+# Start of the tuned fit's start-bias error: 1e-3 rad/s, 1e-2 m/s^2 per axis.
+B0_SIGMA0 = np.repeat([1e-3, 1e-2], 3)
 
 PRESETS = {
     "paper": Preset(width=512, window=16, batch=1000, lr=5e-3, epochs=1600, lambda_g=1e-10,
@@ -379,14 +382,13 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
             "sequences": [q.name for q in seqs], "b0_rule": "training.data.initial_bias",
             **({"init": str(init)} if init is not None else {}), **(meta or {})}
     for si in range(state["stage"], len(stages)):
-        if not _train_stage(r, si, stages[si], opt_state):
+        if stages[si] == TUNED:
+            state[TUNED] = fit_tuned(model, seqs, noise)
+        elif not _train_stage(r, si, stages[si], opt_state):
             return model  # stopped after stop_after_epochs
         opt_state = None
         state["stage"], state["epoch"] = si + 1, 0
-        floor = {"gt_noise_sigma": dict(zip(("phi", "v", "p"), torch.exp(0.5 * gt_log_var.detach())
-                                            .view(3, 3).tolist()))} if "noise" in stages[:si + 1] else {}
-        save_model(model, run_dir, {**meta, "trained": stages[:si + 1],
-                                    "history": state["history"], **floor})
+        _save_stage(model, run_dir, meta, stages[:si + 1], state, gt_log_var)
         _checkpoint(ckpt_path, model, {}, state, gt_log_var)
     return model
 
@@ -398,13 +400,14 @@ def _resume(ckpt_path: Path, model: ImuModel, gt_log_var: torch.Tensor) -> tuple
     if "gt_log_var" in ck:  # checkpoints before the floor start it at GT_LOG_VAR0
         with torch.no_grad():
             gt_log_var.copy_(ck["gt_log_var"])
-    return {k: ck[k] for k in ("stage", "epoch", "done", "history")}, ck["optim"]
+    return ({k: ck[k] for k in ("stage", "epoch", "done", "history", TUNED) if k in ck},
+            ck["optim"])
 
 
 def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
     """The remaining epochs of stage ``si``; False if stopped by ``stop_after_epochs``."""
     if stage not in STAGES:
-        raise ValueError(f"unknown stage {stage!r}; known: {STAGES}")
+        raise ValueError(f"unknown stage {stage!r}; known: {(*STAGES, TUNED)}")
     model, state = r.model, r.state
     n, L, per_batch, epochs = stage_shape(stage, r.preset)
     ch = make_chunks(r.seqs, L, n, model.cfg.torch_dtype)
@@ -467,6 +470,47 @@ def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
                             for k, v in rec.items()), file=sys.stderr)
     state["epoch"], state["done"] = epoch + 1, state["done"] + 1
     _checkpoint(r.ckpt_path, r.model, opts, state, r.gt_log_var)
+
+
+def _save_stage(model: ImuModel, run_dir: Path, meta: dict, trained: list[str], state: dict,
+                gt_log_var: torch.Tensor) -> None:
+    """The model directory after a stage: meta, history, GT floor, tuned noise."""
+    from lbdu_gtsam.tuned_noise import META_KEY, TunedNoise
+
+    floor = {"gt_noise_sigma": dict(zip(("phi", "v", "p"), torch.exp(0.5 * gt_log_var.detach())
+                                        .view(3, 3).tolist()))} if "noise" in trained else {}
+    tuned = {META_KEY: state[TUNED]} if TUNED in state else {}
+    if tuned:
+        model.tuned_noise = TunedNoise.from_json(state[TUNED], run_dir)
+    save_model(model, run_dir, {**meta, "trained": trained, "history": state["history"],
+                                **floor, **tuned})
+
+
+def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
+              horizons_s: tuple[float, ...] = horizons.HORIZONS_S) -> dict:
+    """The tuned constants (``meta.tuned_noise``) by the multi-horizon NLL
+    (:mod:`lbdu_gtsam.training.horizons`) on windows of each horizon tiled over ``seqs``,
+    corrected with the model's bias rollout as stage 3 sees it (with untrained bias
+    stages: the constant b0); start values the datasheet ``noise``."""
+    dtype = model.cfg.torch_dtype
+    dt_s = float(np.median(np.concatenate([q.dt for q in seqs])))
+    traj = rolled_bias(model, seqs)
+    sets = []
+    for h in horizons_s:
+        n = max(int(round(h / dt_s)), 1)
+        ch = make_chunks(seqs, n, n, dtype)
+        b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
+                                  dtype=dtype)
+        with torch.no_grad():
+            c = (model.ode_measurements(ch.u) - frozen_bias(model, "noise", ch.s, ch.dt, b_start))
+        d = torch.float64
+        sets.append(horizons.horizon_set(c[..., :3].to(d), c[..., 3:].to(d), ch.dt.to(d),
+                                         ch.R.to(d), ch.v.to(d), ch.p.to(d), ch.valid, h))
+    theta0 = np.r_[noise.white_psd(), noise.walk_psd(), B0_SIGMA0 ** 2, np.exp(GT_LOG_VAR0)]
+    fit = horizons.fit_variances(sets, theta0)
+    return {"white_psd": fit.white.tolist(), "walk_psd": fit.walk.tolist(),
+            "b0_var": fit.b0.tolist(), "gt_var": fit.gt.tolist(), "nll": fit.nll,
+            "horizons_s": list(horizons_s), "windows": [int(s.valid.sum()) for s in sets]}
 
 
 def _load_bias_stages(model: ImuModel, init: Path) -> None:

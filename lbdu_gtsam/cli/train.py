@@ -15,7 +15,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset root holding the split's sequence folders")
     p.add_argument("--dataset", required=True, choices=["euroc", "tumvi"])
     p.add_argument("--stages", default="gyro,accel,noise",
-                   help="comma-separated, in order (default: gyro,accel,noise)")
+                   help="comma-separated, in order (default: gyro,accel,noise); 'tuned' "
+                        "adds the 12 tuned-constant densities of --noise tuned (a fit of "
+                        "minutes, after the others or alone with --init)")
     p.add_argument("--preset", default="cpu-quick", choices=["cpu-quick", "paper"])
     p.add_argument("--out", required=True, help="run directory (model directory + checkpoint); "
                    "new or empty unless --resume or --overwrite")
@@ -56,14 +58,15 @@ def run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.model_dir import domain_meta
     from lbdu_gtsam.io.out_dir import check_out_dir, prepare_out_dir
     from lbdu_gtsam.training.data import prepare
-    from lbdu_gtsam.training.trainer import PRESETS, STAGES, train
+    from lbdu_gtsam.training.trainer import PRESETS, STAGES, TUNED, train
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
-    bad = [s for s in stages if s not in STAGES]
+    bad = [s for s in stages if s not in (*STAGES, TUNED)]
     if bad:
-        raise SystemExit(f"lbdu train: unknown stage(s) {bad}; choose from {list(STAGES)}")
+        raise SystemExit(f"lbdu train: unknown stage(s) {bad}; choose from "
+                         f"{[*STAGES, TUNED]}")
     if args.resume and args.overwrite:
         raise DataError("--resume/--overwrite", "choose one: continue the run or start afresh")
     if args.resume:
