@@ -120,13 +120,19 @@ def recovery_rpe(series: dict[str, np.ndarray], outage: tuple[float, float]) -> 
     return float(np.sqrt(np.mean(rel.trans_err_m ** 2)))
 
 
-def summary(series: dict[str, np.ndarray]) -> dict:
-    """Scalar consistency figures of a series: mean NEES (None without covariances)."""
+def mean_nees(series: dict[str, np.ndarray]) -> dict[str, float | None]:
+    """``nees_pos``, ``nees_rot``: the mean diagonal NEES of a series (module doc); None
+    without covariances or where a NEES is not finite."""
     out = {}
     for k in ("nees_pos", "nees_rot"):
         v = series.get(k)
-        out[f"{k}_mean"] = float(np.mean(v)) if v is not None and np.all(np.isfinite(v)) else None
+        out[k] = float(np.mean(v)) if v is not None and np.all(np.isfinite(v)) else None
     return out
+
+
+def summary(series: dict[str, np.ndarray]) -> dict:
+    """Scalar consistency figures of a series: mean NEES (None without covariances)."""
+    return {f"{k}_mean": v for k, v in mean_nees(series).items()}
 
 
 def _outage(cell: Cell) -> tuple[float, float] | None:

@@ -25,13 +25,17 @@ from lbdu_gtsam.eval import report
 from lbdu_gtsam.eval.cells import run_cell, run_openloop_cell
 from lbdu_gtsam.eval.executor import CellFn, SweepResult, run_cells
 from lbdu_gtsam.eval.grid import Cell, dumps, expand
-from lbdu_gtsam.eval.labels import LEARNED_LEARNED, RAW_FIXED, short_name
+from lbdu_gtsam.eval.labels import (LEARNED_LEARNED, LEARNED_TUNED, RAW_FIXED, RAW_TUNED,
+                                    short_name)
 
 if TYPE_CHECKING:
     from lbdu_gtsam.options import EstimatorOptions
 from lbdu_gtsam.io.atomic import atomic_path, write_text
 
-ABLATION_MODES = (RAW_FIXED, ("learned", "fixed"), ("raw", "learned"), LEARNED_LEARNED)
+# Raw+Tuned / Learned+Tuned: the tuned-constant baseline (--noise tuned) beside each.
+ABLATION_MODES = (RAW_FIXED, ("learned", "fixed"), ("raw", "learned"), LEARNED_LEARNED,
+                  RAW_TUNED, LEARNED_TUNED)
+MODES = (RAW_FIXED, LEARNED_LEARNED, RAW_TUNED, LEARNED_TUNED)
 OPENLOOP_MODES = ("raw", "raw-static", "linear", "learned")
 OUTAGE_DURATIONS_S = (1, 2, 3, 5, 10)
 OUTAGE_START_S = 50.0
@@ -88,22 +92,22 @@ def register(exp: Experiment) -> Experiment:
 
 for _exp in (
     Experiment("nominal", "APE/AOE on the EuRoC and TUM-VI test sequences, Raw+Fixed vs "
-               "Learned+Learned (Table IV)", EUROC_TEST + TUMVI_TEST, (RAW_FIXED, LEARNED_LEARNED),
+               "Learned+Learned and the tuned constants (Table IV)", EUROC_TEST + TUMVI_TEST, MODES,
                tables=report.tables_nominal, figures=report.figures_modes),
     Experiment("outage", "an outage at 50 s lasting 1-10 s on the EuRoC test sequences: mean "
                "RPE/ROE per duration (Table V), APE and recovery RPE (Fig. outage)", EUROC_TEST,
-               (RAW_FIXED, LEARNED_LEARNED), tables=report.tables_outage,
+               MODES, tables=report.tables_outage,
                figures=report.figures_outage, outage_durations_s=OUTAGE_DURATIONS_S),
     Experiment("distortion", "the repeated pixel-shift ramp on V2_02: median AOE/APE over "
                "repeats (Table VI, Fig. distortion)", ("V2_02_medium",),
-               (RAW_FIXED, LEARNED_LEARNED), tables=report.tables_distortion,
+               MODES, tables=report.tables_distortion,
                figures=report.figures_modes, distortion="paper"),
     Experiment("ablation", "a 3 s outage at 50 s on the EuRoC test sequences, bias x noise "
                "modes (Table VII)", EUROC_TEST, ABLATION_MODES, tables=report.tables_ablation,
                figures=report.figures_modes, outage_durations_s=(3,)),
     Experiment("filter-vs-smoother", "the same inputs through the MSCKF, the fixed-lag "
                "smoother and batch refinement: accuracy, NEES, realtime factor", EUROC_TEST,
-               (RAW_FIXED, LEARNED_LEARNED), tables=report.tables_filter_vs_smoother,
+               MODES, tables=report.tables_filter_vs_smoother,
                figures=report.figures_filter_vs_smoother,
                estimators=("msckf", "smoother", "batch")),
     Experiment("open-loop", "open-loop gyro and strapdown integration (lbdu integrate) on the "
@@ -187,7 +191,7 @@ def parse_models(specs: list[str] | None) -> dict[str, str]:
 
 
 def _needs_model(exp: Experiment) -> bool:
-    return any(b in ("learned", "linear") or n == "learned" for b, n in exp.modes)
+    return any(b in ("learned", "linear") or n in ("learned", "tuned") for b, n in exp.modes)
 
 
 def git_state(root: Path) -> dict:

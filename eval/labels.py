@@ -6,8 +6,11 @@ import re
 
 RAW_FIXED = ("raw", "fixed")
 LEARNED_LEARNED = ("learned", "learned")
+RAW_TUNED = ("raw", "tuned")
+LEARNED_TUNED = ("learned", "tuned")
 MODE_LABELS = {RAW_FIXED: "Raw+Fixed", ("learned", "fixed"): "Learned+Fixed",
-               ("raw", "learned"): "Raw+Learned", LEARNED_LEARNED: "Learned+Learned"}
+               ("raw", "learned"): "Raw+Learned", LEARNED_LEARNED: "Learned+Learned",
+               RAW_TUNED: "Raw+Tuned", LEARNED_TUNED: "Learned+Tuned"}
 
 
 def short_name(sequence: str) -> str:

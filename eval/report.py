@@ -205,7 +205,7 @@ def tables_distortion(rows: Rows) -> list[str]:
 def tables_ablation(rows: Rows) -> list[str]:
     durs = ", ".join(f"{d:g} s" for d in _durations(rows))
     return [f"### {est}: APE / RPE (m) under a {durs} outage, bias x noise modes\n\n"
-            "Table VII transposed: one row per sequence, the four modes side by side.\n\n"
+            "Table VII transposed: one row per sequence, the modes side by side.\n\n"
             + _mode_table(rows, rows.sequences, ["APE", "RPE"], estimator=est)
             for est in _estimators(rows)]
 

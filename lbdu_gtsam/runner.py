@@ -6,7 +6,8 @@ apart. ``ESTIMATORS`` maps a name to ``"module:function"``; the function takes a
 :class:`EstimationProblem` and returns an :class:`EstimatorResult`.
 
 Outputs in the run folder: ``trajectory.tum`` (estimates at the camera stamps),
-``metrics.json`` (APE/AOE/RPE/ROE against the ground truth, when there is one),
+``metrics.json`` (APE/AOE/RPE/ROE against the ground truth, when there is one, and
+the mean diagonal NEES ``nees_pos``/``nees_rot`` when the estimator gives covariances),
 ``cov_diag.npy`` ((M,15) error-state variances at the same stamps), ``bias.npy``
 ((M,6) estimated [b_g rad/s, b_a m/s^2] at the same stamps), ``timing.json``
 ``run.json`` (the resolved config, the sequence and what was chosen) and
@@ -209,6 +210,15 @@ def evaluate(seq: Sequence, result: EstimatorResult) -> dict:
         return {"note": str(e)}
 
 
+def _mean_nees(seq: Sequence, result: EstimatorResult) -> dict:
+    """``nees_pos``, ``nees_rot``: mean diagonal NEES against the ground truth, as the
+    experiments compute it (:func:`lbdu_gtsam.eval.cells.mean_nees`)."""
+    from lbdu_gtsam.eval.cells import cell_series, mean_nees
+
+    return mean_nees(cell_series(seq, result.t_ns, result.p_WB, result.q_WB_wxyz, result.b,
+                                 result.cov_diag))
+
+
 def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
         ) -> tuple[EstimatorResult, dict]:
     """Build, run and write; returns the result and the metrics dict."""
@@ -239,6 +249,8 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     for line in health.warnings + [f"diverged: {d}" for d in health.divergences]:
         warnings.warn(line, stacklevel=2)
     metrics.update(health.to_json(result))
+    if result.cov_diag is not None and "ape_m" in metrics:
+        metrics.update(_mean_nees(problem.seq, result))
     span_s = result.span_s(problem.x0.t_ns)
     timing = dict(result.timing_s, build_s=t_build, estimator_s=t_run, span_s=span_s,
                   realtime_factor=span_s / t_run if t_run > 0 else None)

@@ -41,7 +41,8 @@ def sim_root(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def zero_model(sim_root, tmp_path_factory) -> Path:
     """A tiny model directory whose bias ODE outputs zero and whose noise net outputs the
-    datasheet densities: 'learned' modes must then reproduce 'raw'/'fixed' exactly."""
+    datasheet densities, with the datasheet as its tuned noise: 'learned' and 'tuned'
+    modes must then reproduce 'raw'/'fixed' exactly."""
     import torch
 
     from lbdu_gtsam.model_dir import save_model
@@ -55,7 +56,8 @@ def zero_model(sim_root, tmp_path_factory) -> Path:
         for mlp in (model.bias.f_g, model.bias.f_a):
             mlp.out.weight.zero_()
             mlp.out.bias.zero_()
-    return save_model(model, tmp_path_factory.mktemp("model") / "zero")
+    tuned = {"white_psd": n.white_psd().tolist(), "walk_psd": n.walk_psd().tolist()}
+    return save_model(model, tmp_path_factory.mktemp("model") / "zero", {"tuned_noise": tuned})
 
 
 def _seqs(root: Path, names=("simA", "simB")) -> dict:
@@ -71,7 +73,7 @@ def test_plans_pair_methods_on_seeds_and_follow_the_paper() -> None:
             "dataset-room2_512_16": {"dataset": "tumvi"}}
     outage = plan(EXPERIMENTS["outage"], {k: v for k, v in seqs.items() if v["dataset"] == "euroc"},
                   ["msckf", "smoother"], repeats=3)
-    assert len(outage) == 4 * 5 * 2 * 2 * 3
+    assert len(outage) == 4 * 5 * 2 * 4 * 3   # sequences x durations x estimators x modes x repeats
     assert {c.protocol_dict["outage"] for c in outage} == {(50.0, d) for d in (1, 2, 3, 5, 10)}
     # Every method sees the same features in a repeat; repeats differ.
     by = {}
@@ -80,10 +82,11 @@ def test_plans_pair_methods_on_seeds_and_follow_the_paper() -> None:
     assert all(len(s) == 1 for s in by.values()) and len({min(s) for s in by.values()}) == len(by)
     ablation = plan(EXPERIMENTS["ablation"], {"V2_02_medium": {"dataset": "euroc"}}, ["msckf"], 1)
     assert {(c.bias, c.noise) for c in ablation} == {RAW_FIXED, LEARNED_LEARNED, ("raw", "learned"),
-                                                     ("learned", "fixed")}
+                                                     ("learned", "fixed"), ("raw", "tuned"),
+                                                     ("learned", "tuned")}
     assert {c.protocol_dict["outage"] for c in ablation} == {(50.0, 3)}
     dist = plan(EXPERIMENTS["distortion"], {"V2_02_medium": {"dataset": "euroc"}}, ["msckf"], 3)
-    assert [c.protocol_dict for c in dist][:1] == [{"distortion": "paper"}] and len(dist) == 6
+    assert [c.protocol_dict for c in dist][:1] == [{"distortion": "paper"}] and len(dist) == 12
     ol = plan(EXPERIMENTS["open-loop"], seqs, ["integrate"], repeats=3)
     assert {c.bias for c in ol if c.sequence == "dataset-room2_512_16"} == {"raw", "linear", "learned"}
     assert len([c for c in ol if c.sequence == "MH_04_difficult"]) == 4   # deterministic: 1 repeat
@@ -140,19 +143,23 @@ def test_nominal_end_to_end_and_report_regenerates(sim_root, zero_model, tmp_pat
     assert config["git"]["commit"] and config["repeats"] == 2 and config["command"][:3] == ["lbdu", "experiment", "nominal"]
     assert config["sequences"]["simA"]["path"] == str(sim_root / "simA")
     rows = json.loads((out / "metrics.json").read_text())
-    assert len(rows["cells"]) == 4 and rows["failed"] == []
-    by = {(r["cell"]["bias"], r["cell"]["repeat"]): r["metrics"] for r in rows["cells"]}
+    assert len(rows["cells"]) == 8 and rows["failed"] == []
+    by = {(r["cell"]["bias"], r["cell"]["noise"], r["cell"]["repeat"]): r["metrics"]
+          for r in rows["cells"]}
     # The zero model is the raw model: identical estimates, hence identical metrics.
     for rep in (0, 1):
-        assert by[("learned", rep)]["ape_m"] == pytest.approx(by[("raw", rep)]["ape_m"], rel=1e-6)
+        for mode in (("learned", "learned"), ("raw", "tuned"), ("learned", "tuned")):
+            assert by[(*mode, rep)]["ape_m"] == pytest.approx(by[("raw", "fixed", rep)]["ape_m"],
+                                                              rel=1e-6)
     # The table shows the median and [min, max] over the repeats of metrics.json.
-    apes = sorted(by[("raw", r)]["ape_m"] for r in (0, 1))
+    apes = sorted(by[("raw", "fixed", r)]["ape_m"] for r in (0, 1))
     md = (out / "tables.md").read_text()
     row = next(line for line in md.splitlines() if line.startswith("| simA")).replace("*", "")
     assert f"| {np.median(apes):.3f} [{apes[0]:.3f}, {apes[1]:.3f}] |" in row
 
     # NEES recomputed from the runner's files and the sequence's ground truth.
-    key = next(r["cell"]["key"] for r in rows["cells"] if r["cell"]["bias"] == "raw")
+    key = next(r["cell"]["key"] for r in rows["cells"] if r["cell"]["bias"] == "raw"
+               and r["cell"]["noise"] == "fixed")
     cell_dir = out / "cells" / key
     est, cov = read_tum(cell_dir / "trajectory.tum"), np.load(cell_dir / "cov_diag.npy")
     gt = load_sequence(sim_root / "simA").gt.interpolate(est.t_ns)
@@ -179,7 +186,7 @@ def test_nominal_end_to_end_and_report_regenerates(sim_root, zero_model, tmp_pat
 
     capsys.readouterr()
     assert main(argv) == 0                      # resumed: nothing left to run
-    assert "4 cells done (4 cached)" in capsys.readouterr().out
+    assert "8 cells done (8 cached)" in capsys.readouterr().out
     with pytest.raises(DataError, match="other settings"):
         run_experiment("nominal", sim_root, out, sequences=["simA"], estimators=["msckf"],
                        models={"*": str(zero_model)}, duration_s=3.0)
@@ -218,7 +225,8 @@ def test_outage_table_from_saved_metrics(tmp_path) -> None:
 
     def expected(bias: str, d: float) -> float:
         per_rep = [np.mean([r["metrics"]["rpe_m"] for r in rows
-                            if r["cell"]["bias"] == bias and r["cell"]["repeat"] == k
+                            if (r["cell"]["bias"], r["cell"]["noise"]) == (bias, bias.replace(
+                                "raw", "fixed")) and r["cell"]["repeat"] == k
                             and r["cell"]["protocol"]["outage"][1] == d]) for k in range(3)]
         return float(np.median(per_rep))
 
@@ -227,7 +235,8 @@ def test_outage_table_from_saved_metrics(tmp_path) -> None:
     cells_txt = [c.strip() for c in line.strip("|").split("|")]
     assert re.sub(r"\*|\s\[.*", "", cells_txt[1]) == f"{raw:.3f}"
     assert re.sub(r"\*|\s\[.*", "", cells_txt[3]) == f"{lrn:.3f}"
-    assert cells_txt[5] == f"{100 * (raw - lrn) / raw:+.1f}"
+    # Columns: Raw+Fixed, Learned+Learned, Raw+Tuned, Learned+Tuned (RPE, ROE each), red. RPE.
+    assert cells_txt[9] == f"{100 * (raw - lrn) / raw:+.1f}"
     assert (tmp_path / "figures" / "outage_MH_04_msckf.pdf").is_file()
 
 

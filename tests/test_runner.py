@@ -128,3 +128,21 @@ def test_a_diverged_run_still_writes_its_outputs(sim_dir, tmp_path, monkeypatch)
     assert metrics["diverged"] == "non_finite" and "non-finite pose" in metrics["note"]
     assert json.loads((out / "metrics.json").read_text()) == metrics
     assert (out / "timing.json").is_file() and (out / "run.json").is_file()
+
+
+def test_metrics_hold_the_mean_diagonal_nees(sim_dir, tmp_path):
+    """``nees_pos``/``nees_rot`` in metrics.json, recomputed from the written trajectory and
+    covariances against the sequence's ground truth (unaligned: the run starts from it)."""
+    from lbdu_gtsam import so3
+    from lbdu_gtsam.io.asl import load_sequence
+
+    out = tmp_path / "run"
+    assert main(["run", "--estimator", "msckf", "--data", str(sim_dir), "--seed", "1",
+                 "--duration", "5", "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    est, cov = read_tum(out / "trajectory.tum"), np.load(out / "cov_diag.npy")
+    gt = load_sequence(sim_dir).gt.interpolate(est.t_ns)
+    dp = gt.p_WB - est.p_WB
+    dth = so3.log(np.swapaxes(est.R_WB, 1, 2) @ gt.R_WB)
+    assert metrics["nees_pos"] == pytest.approx(np.mean(np.sum(dp ** 2 / cov[:, 6:9], 1)), rel=1e-6)
+    assert metrics["nees_rot"] == pytest.approx(np.mean(np.sum(dth ** 2 / cov[:, 0:3], 1)), rel=1e-6)
