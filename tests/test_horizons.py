@@ -69,10 +69,10 @@ def test_basis_equals_brute_force_15_state_propagation():
     torch.testing.assert_close(hz.covariance_basis(w, a, dt) @ th, ref, rtol=1e-9, atol=1e-18)
 
 
-def _planted_errors(M, n, white, walk, b0, rng):
+def _planted_errors(M, n, white, walk, b0, rng, dt=DT):
     """(M, n, 6) measurement errors: white noise, a per-window start bias error, a walk."""
-    noise = rng.standard_normal((M, n, 6)) * np.sqrt(white / DT)
-    steps = rng.standard_normal((M, n, 6)) * np.sqrt(walk * DT)
+    noise = rng.standard_normal((M, n, 6)) * np.sqrt(white / dt)
+    steps = rng.standard_normal((M, n, 6)) * np.sqrt(walk * dt)
     walked = np.concatenate([np.zeros((M, 1, 6)), np.cumsum(steps, 1)[:, :-1]], 1)
     return noise + rng.standard_normal((M, 1, 6)) * np.sqrt(b0) + walked
 
@@ -102,16 +102,16 @@ def _check_recovered(fit):
 
 def test_nll_minimizer_recovers_planted_values_at_rest():
     """At rest (R = I, v = p = 0): the measured inputs are gravity plus the planted
-    errors; the fit starts 10x off and recovers white noise, walk and start error."""
+    errors (100 Hz); the fit starts 10x off and recovers white noise, walk and start error."""
     rng = np.random.default_rng(0)
-    sets = []
+    sets, dt = [], 0.01
     for h in (0.2, 1.0, 5.0):
-        n, M = int(round(h / DT)), {0.2: 1500, 1.0: 400, 5.0: 200}[h]
-        err = torch.as_tensor(_planted_errors(M, n, rng=rng, **PLANTED))
+        n, M = int(round(h / dt)), {0.2: 1500, 1.0: 400, 5.0: 200}[h]
+        err = torch.as_tensor(_planted_errors(M, n, rng=rng, dt=dt, **PLANTED))
         a = err[..., 3:] + torch.tensor([0.0, 0.0, GRAVITY_MPS2], dtype=torch.float64)
         R = torch.eye(3, dtype=torch.float64).expand(M, n + 1, 3, 3)
         zeros = torch.zeros(M, n + 1, 3, dtype=torch.float64)
-        sets.append(hz.horizon_set(err[..., :3], a, torch.full((M, n), DT, dtype=torch.float64),
+        sets.append(hz.horizon_set(err[..., :3], a, torch.full((M, n), dt, dtype=torch.float64),
                                    R, zeros, zeros, torch.ones(M), h))
     theta0 = np.r_[PLANTED["white"] * 10, PLANTED["walk"] / 10, PLANTED["b0"] * 10, GT_VAR * 10]
     fit = hz.fit_variances(sets, theta0)

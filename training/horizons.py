@@ -148,7 +148,7 @@ def multi_horizon_nll(sets: list[HorizonSet], log_theta: torch.Tensor,
     theta = torch.exp(log_theta)
     total = 0.0
     for s in sets:
-        C = s.basis[:, rows, rows] @ theta
+        C = s.covariance(theta)[:, rows, rows]
         L = torch.linalg.cholesky(C)
         z = torch.linalg.solve_triangular(L, s.e[:, rows, None], upper=False)[..., 0]
         logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
@@ -170,16 +170,21 @@ class HorizonFit:
     nll: float
 
 
-def fit_variances(sets: list[HorizonSet], theta0: np.ndarray, span: float = 25.0
-                  ) -> HorizonFit:
+def fit_variances(sets: list[HorizonSet], theta0: np.ndarray, span: float = 25.0,
+                  floor: np.ndarray | None = None) -> HorizonFit:
     """Minimize :func:`multi_horizon_nll` over the log-variances from ``theta0`` (27,),
     decoupled as stage 3 is: the gyro side on the rotation terms (which no accel-side
     variance enters), then the accel side on velocity/position with the gyro side held.
     L-BFGS-B (scipy) with each log-variance within ``span`` of its start, so that a
-    variance the data cannot see (a GT floor far below the noise) stays finite."""
+    variance the data cannot see (a GT floor far below the noise) stays finite;
+    ``floor`` (27,): lower bounds on the variances where finite (NaN: none)."""
     from scipy.optimize import minimize
 
     log_theta = np.log(np.asarray(theta0, dtype=float))
+    lo = log_theta - span
+    if floor is not None:
+        lo = np.where(np.isfinite(floor), np.log(np.where(np.isfinite(floor), floor, 1.0)), lo)
+    log_theta = np.maximum(log_theta, lo)
     gyro = np.zeros(N_THETA, dtype=bool)
     gyro[GYRO_THETA] = True
     for side, rows in ((gyro, slice(0, 3)), (~gyro, slice(3, 9))):
@@ -191,7 +196,7 @@ def fit_variances(sets: list[HorizonSet], theta0: np.ndarray, span: float = 25.0
             return float(loss.detach()), xs.grad.numpy()
         x0 = log_theta[side]
         res = minimize(f, x0, jac=True, method="L-BFGS-B",
-                       bounds=list(zip(x0 - span, x0 + span)),
+                       bounds=list(zip(lo[side], x0 + span)),
                        options={"maxiter": 1000, "ftol": 1e-14, "gtol": 1e-9})
         log_theta[side] = res.x
     th = np.exp(log_theta)

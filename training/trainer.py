@@ -491,7 +491,12 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
     """The tuned constants (``meta.tuned_noise``) by the multi-horizon NLL
     (:mod:`lbdu_gtsam.training.horizons`) on windows of each horizon tiled over ``seqs``,
     corrected with the model's bias rollout as stage 3 sees it (with untrained bias
-    stages: the constant b0); start values the datasheet ``noise``."""
+    stages: the constant b0); start values the datasheet ``noise``.
+
+    The walk densities are held at or above the datasheet's: on EuRoC's train split
+    (raw b0) the fit without that bound took most walks to zero, the start-bias error
+    (``T^2``) explaining what the walk (``T^3``) would within 5 s, and an estimator
+    given no walk cannot follow its bias."""
     dtype = model.cfg.torch_dtype
     dt_s = float(np.median(np.concatenate([q.dt for q in seqs])))
     traj = rolled_bias(model, seqs)
@@ -507,7 +512,9 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
         sets.append(horizons.horizon_set(c[..., :3].to(d), c[..., 3:].to(d), ch.dt.to(d),
                                          ch.R.to(d), ch.v.to(d), ch.p.to(d), ch.valid, h))
     theta0 = np.r_[noise.white_psd(), noise.walk_psd(), B0_SIGMA0 ** 2, np.exp(GT_LOG_VAR0)]
-    fit = horizons.fit_variances(sets, theta0)
+    floor = np.full(horizons.N_THETA, np.nan)
+    floor[horizons.WALK] = noise.walk_psd()
+    fit = horizons.fit_variances(sets, theta0, floor=floor)
     return {"white_psd": fit.white.tolist(), "walk_psd": fit.walk.tolist(),
             "b0_var": fit.b0.tolist(), "gt_var": fit.gt.tolist(), "nll": fit.nll,
             "horizons_s": list(horizons_s), "windows": [int(s.valid.sum()) for s in sets]}
