@@ -57,6 +57,35 @@ def time_pairs(t_s: np.ndarray, start_s: float, stop_s: float, dt_s: float
     return i[keep], j[keep]
 
 
+def _gt_at(seq: Sequence, t_ns: np.ndarray):
+    """The ground truth at ``t_ns`` and the (M,) mask of the stamps it covers (>= 3)."""
+    gt = seq.gt.interpolate(t_ns, strict=False)
+    ok = np.all(np.isfinite(gt.p_WB), axis=1) & np.all(np.isfinite(gt.q_WB_wxyz), axis=1)
+    if ok.sum() < 3:
+        raise ValueError(f"only {int(ok.sum())} estimates inside the ground truth")
+    return gt, ok
+
+
+def unaligned_errors(p: np.ndarray, R: np.ndarray, p_gt: np.ndarray, R_gt: np.ndarray,
+                     cov_diag: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The unaligned errors ``dp_W``, ``dtheta`` (module doc) of (M,3) positions and (M,3,3)
+    rotations and, with (M,15) ``cov_diag``, the per-row diagonal ``nees_pos``, ``nees_rot``."""
+    out = {"dp_W": p_gt - p, "dtheta": so3.log(np.swapaxes(R, 1, 2) @ R_gt)}
+    if cov_diag is not None:
+        out["nees_rot"] = nees_diag(out["dtheta"], cov_diag[:, 0:3])
+        out["nees_pos"] = nees_diag(out["dp_W"], cov_diag[:, 6:9])
+    return out
+
+
+def run_nees(seq: Sequence, t_ns: np.ndarray, p_WB: np.ndarray, q_WB_wxyz: np.ndarray,
+             cov_diag: np.ndarray) -> dict[str, float | None]:
+    """Mean diagonal NEES (:func:`mean_nees`) of one run against ``seq.gt``: no alignment,
+    the estimators start from the ground truth (module doc)."""
+    gt, ok = _gt_at(seq, t_ns)
+    return mean_nees(unaligned_errors(p_WB[ok], so3.quat_to_matrix(q_WB_wxyz[ok]), gt.p_WB[ok],
+                                      so3.quat_to_matrix(gt.q_WB_wxyz[ok]), cov_diag[ok]))
+
+
 def cell_series(seq: Sequence, t_ns: np.ndarray, p_WB: np.ndarray, q_WB_wxyz: np.ndarray,
                 b: np.ndarray, cov_diag: np.ndarray | None,
                 outage: tuple[float, float] | None = None) -> dict[str, np.ndarray]:
@@ -71,10 +100,7 @@ def cell_series(seq: Sequence, t_ns: np.ndarray, p_WB: np.ndarray, q_WB_wxyz: np
     alignment fitted on the poses before the outage only (unaligned when those poses
     are too few or too static to fix one).
     """
-    gt = seq.gt.interpolate(t_ns, strict=False)
-    ok = np.all(np.isfinite(gt.p_WB), axis=1) & np.all(np.isfinite(gt.q_WB_wxyz), axis=1)
-    if ok.sum() < 3:
-        raise ValueError(f"only {int(ok.sum())} estimates inside the ground truth")
+    gt, ok = _gt_at(seq, t_ns)
     p, R = p_WB[ok], so3.quat_to_matrix(q_WB_wxyz[ok])
     p_gt, R_gt = gt.p_WB[ok], so3.quat_to_matrix(gt.q_WB_wxyz[ok])
     al = align(p, p_gt, "se3")
@@ -85,7 +111,7 @@ def cell_series(seq: Sequence, t_ns: np.ndarray, p_WB: np.ndarray, q_WB_wxyz: np
         "p_gt": p_gt, "q_gt": gt.q_WB_wxyz[ok],
         "pos_err_m": np.linalg.norm(p_al - p_gt, axis=1),
         "rot_err_deg": np.degrees(np.linalg.norm(so3.log(np.swapaxes(R_al, 1, 2) @ R_gt), axis=1)),
-        "dp_W": p_gt - p, "dtheta": so3.log(np.swapaxes(R, 1, 2) @ R_gt),
+        **unaligned_errors(p, R, p_gt, R_gt, None if cov_diag is None else cov_diag[ok]),
         "b_est": b[ok],
     }
     if gt.b_g is not None and gt.b_a is not None:
@@ -94,8 +120,6 @@ def cell_series(seq: Sequence, t_ns: np.ndarray, p_WB: np.ndarray, q_WB_wxyz: np
         cov = cov_diag[ok]
         out["sigma_theta"] = np.sqrt(cov[:, 0:3])
         out["sigma_p"] = np.sqrt(cov[:, 6:9])
-        out["nees_rot"] = nees_diag(out["dtheta"], cov[:, 0:3])
-        out["nees_pos"] = nees_diag(out["dp_W"], cov[:, 6:9])
     if outage is not None:
         pre = out["t_s"] < outage[0]
         try:

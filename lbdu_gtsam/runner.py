@@ -212,11 +212,10 @@ def evaluate(seq: Sequence, result: EstimatorResult) -> dict:
 
 def _mean_nees(seq: Sequence, result: EstimatorResult) -> dict:
     """``nees_pos``, ``nees_rot``: mean diagonal NEES against the ground truth, as the
-    experiments compute it (:func:`lbdu_gtsam.eval.cells.mean_nees`)."""
-    from lbdu_gtsam.eval.cells import cell_series, mean_nees
+    experiments compute it (:func:`lbdu_gtsam.eval.cells.run_nees`)."""
+    from lbdu_gtsam.eval.cells import run_nees
 
-    return mean_nees(cell_series(seq, result.t_ns, result.p_WB, result.q_WB_wxyz, result.b,
-                                 result.cov_diag))
+    return run_nees(seq, result.t_ns, result.p_WB, result.q_WB_wxyz, result.cov_diag)
 
 
 def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
