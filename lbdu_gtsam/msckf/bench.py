@@ -4,8 +4,9 @@ On one full EuRoC sequence (default V1_01, or ``--data``) with semi-synthetic
 tracks, the filter runs twice on the same problem: random-walk bias + datasheet
 noise, then the learned bias ODE + learned noise (``--model``; without one, an
 untrained model of the default architecture, which costs the same to evaluate).
-The measurement runs in a child process with BLAS limited to one thread, so the
-numbers are single-core ones. Real-time factor = sequence span / filter time,
+The measurement runs in a child process with the thread settings every ``lbdu``
+command gets (:mod:`lbdu_gtsam.threads`: one thread unless the user set one), so
+the numbers are what a user gets. Real-time factor = sequence span / filter time,
 by the wall clock and by the process's CPU time (which other jobs on a shared
 machine inflate much less than the wall clock).
 """
@@ -19,10 +20,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from lbdu_gtsam.threads import THREAD_VARS
-
-SINGLE_THREAD = {k: "1" for k in THREAD_VARS}
-
+from lbdu_gtsam.threads import user_threads
 
 def _sequence(args: argparse.Namespace) -> Path:
     from lbdu_gtsam.errors import DataError
@@ -77,7 +75,7 @@ def bench(args: argparse.Namespace) -> int:
     cmd = [sys.executable, "-m", "lbdu_gtsam.msckf.bench", str(seq_dir)]
     if args.model:
         cmd.append(str(args.model))
-    out = subprocess.run(cmd, env={**os.environ, **SINGLE_THREAD}, capture_output=True, text=True)
+    out = subprocess.run(cmd, env=dict(os.environ), capture_output=True, text=True)
     if out.returncode != 0:
         sys.stderr.write(out.stderr)
         return out.returncode
@@ -86,8 +84,9 @@ def bench(args: argparse.Namespace) -> int:
         print(json.dumps(r, indent=2))
         return 0
     raw, lrn = r["runs"]["raw"], r["runs"]["learned"]
+    threads = ", ".join(f"{k}={v}" for k, v in user_threads().items())
     print(f"MSCKF on {r['sequence']} ({raw['span_s']:.1f} s, {r['obs_per_frame']:.0f} obs/frame, "
-          f"semi-synthetic tracks), one BLAS thread; learned model: {r['model']}")
+          f"semi-synthetic tracks), threads {threads}; learned model: {r['model']}")
     print(f"{'stage [s]':<16}{'raw':>10}{'learned':>10}{'ratio':>8}")
     for k in ("propagation", "bias_model", "update", "total"):
         print(f"{k:<16}{raw[k]:>10.2f}{lrn[k]:>10.2f}{lrn[k] / raw[k]:>8.2f}")
