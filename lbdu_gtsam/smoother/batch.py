@@ -88,14 +88,16 @@ def build_graph(problem: EstimationProblem, opts: GraphOptions, mode: str, kf_t:
             graph.add(f)
     kf_of_obs = frame_kf[tracks.obs_frame]
     keep = kf_of_obs >= 0
+    uv, usable = cam.measure(tracks.xy_norm[keep])
+    keep[keep] = usable
     order = np.lexsort((kf_of_obs[keep], tracks.obs_track[keep]))
     tid = tracks.obs_track[keep][order]
     kf = kf_of_obs[keep][order]
-    xy = tracks.xy_norm[keep][order]
+    uv = uv[usable][order]
     starts = np.r_[0, np.nonzero(np.diff(tid))[0] + 1, len(tid)]
     for a, b in zip(starts[:-1], starts[1:]):
         if b - a >= opts.min_track_obs:
-            graph.add(cam.smart(list(zip(kf[a:b].tolist(), xy[a:b]))))
+            graph.add(cam.smart(list(zip(kf[a:b].tolist(), uv[a:b]))))
             n_smart += 1
     return graph, values, n_smart, int(at_rest.sum())
 

@@ -34,7 +34,7 @@ from gtsam.symbol_shorthand import B, V, X
 from lbdu_gtsam import so3
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
-from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, NormalizedCamera,
+from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, SmartCamera,
                                        implausible_state, keyframe_schedule, nav_from_state,
                                        prior_factors, resolve_imu_factor, rest_factors,
                                        rest_keyframes)
@@ -278,9 +278,9 @@ class FixedLagVio:
         return sm, [self.smoothed_nav[n] for n in sm], [self.smoothed_bias[n] for n in sm]
 
 
-def camera_for(problem: EstimationProblem, opts: GraphOptions) -> NormalizedCamera:
+def camera_for(problem: EstimationProblem, opts: GraphOptions) -> SmartCamera:
     """The vision factors' camera (:meth:`EstimationProblem.camera`)."""
-    return NormalizedCamera(problem.camera("the smoother's vision factors"), opts)
+    return SmartCamera(problem.camera("the smoother's vision factors"), opts)
 
 
 def marginal_variances(smoother: gtsam.IncrementalFixedLagSmoother, n: int,

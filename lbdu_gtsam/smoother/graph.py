@@ -11,11 +11,10 @@ IMU factors (``imu_factor``):
 - ``"combined"``: ``CombinedImuFactor`` (random walk, the conventional baseline).
 - ``"auto"``: ``"native"`` for a random-walk model, else ``"learned"``.
 
-Vision: one ``SmartProjectionPoseFactorCal3DS2`` per track segment
-(:mod:`lbdu_gtsam.smoother.vision`) on undistorted normalized coordinates
-``xy_norm`` with an identity calibration (fx = fy = 1, no distortion), so radtan
-(EuRoC) and equidistant (TUM-VI) cameras share one path; the pixel noise and the
-outlier threshold (stated in px) are divided by the camera's fx.
+Vision: one smart factor per track segment (:mod:`lbdu_gtsam.smoother.vision`) on
+distorted pixels with the calibrated camera model (:class:`SmartCamera`), so the
+isotropic pixel noise is the measurement's noise everywhere in the image, as the
+MSCKF's per-observation whitening makes it.
 
 Rest (:func:`rest_factors`): at a keyframe whose camera frame is at rest by the MSCKF's
 test and settings (:class:`lbdu_gtsam.vision.motion.RestOptions`,
@@ -34,7 +33,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from lbdu_gtsam.choices import ImuFactor, SmartLinearization
+from lbdu_gtsam.choices import DistortionModel, ImuFactor, SmartLinearization
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.factors.interval import DEFAULT_REROLL, ImuInterval
 from lbdu_gtsam.factors.learned_imu import learned_imu_factor
@@ -43,6 +42,7 @@ from lbdu_gtsam.factors.preintegration import (combined_params, from_gtsam_bias,
                                                imu_segments, preintegrate, to_gtsam_bias,
                                                to_gtsam_order)
 from lbdu_gtsam.imu_model import BoundImuModel, RandomWalkBias
+from lbdu_gtsam.vision.camera import distort
 from lbdu_gtsam.vision.motion import RestOptions, rest_frames
 from lbdu_gtsam.vision.rig import EstimatorCamera
 from lbdu_gtsam.vision.tracks import FeatureTracks
@@ -254,31 +254,72 @@ def rest_factors(n: int, previous_at_rest: bool, opts: GraphOptions, sigma_mps: 
     return out
 
 
-class NormalizedCamera:
-    """Smart factors on normalized coordinates for one camera (``cam.T_BC``: the camera's
-    pose in the body frame, ``p_B = T_BC p_C``; ``cam.fx`` px, to state pixel thresholds)."""
+class SmartCamera:
+    """Smart factors for one camera (``cam.T_BC``: its pose in the body frame, ``p_B =
+    T_BC p_C``) on distorted pixels, with GTSAM's model of the calibration: ``Cal3DS2``
+    (radtan: OpenCV's k1, k2, p1, p2), ``Cal3Fisheye`` (equidistant: Kannala-Brandt k1..k4)
+    or, without a calibration, the pinhole ``Cal3_S2`` of ``cam.fx``.
+
+    The tracker's pixel noise is isotropic, ``sigma_px``, so the factor's noise model is
+    exact. A smart factor takes one noise model for all its observations, so in
+    undistorted normalized coordinates (each observation's noise ``sigma_px D^-1 D^-T``,
+    ``D = d uv / d xy``) no isotropic sigma, nor any rescaling of the measurement, whitens
+    every view of a track: the per-view whitener ``D / sigma_px`` the MSCKF applies needs
+    the distortion inside the projection. Rank tolerance (Kimera's 1 px) and the outlier
+    threshold are in px.
+    """
 
     def __init__(self, cam: EstimatorCamera, opts: GraphOptions) -> None:
         self.camera = cam
-        fx = self.fx = cam.fx
-        self.K = gtsam.Cal3DS2(1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        self.noise = gtsam.noiseModel.Isotropic.Sigma(2, cam.sigma_px / fx)
+        self.K, self._factor = _gtsam_calibration(cam)
+        self.noise = gtsam.noiseModel.Isotropic.Sigma(2, cam.sigma_px)
         self.body_P_sensor = gtsam.Pose3(np.asarray(cam.T_BC, dtype=float))
         self.params = gtsam.SmartProjectionParams()
         self.params.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
         self.params.setLinearizationMode(getattr(gtsam.LinearizationMode, opts.smart_linearization.value))
-        # Kimera's rank tolerance of 1 px, in the normalized units of this K.
-        self.params.setRankTolerance(1.0 / fx)
+        self.params.setRankTolerance(1.0)
         self.params.setLandmarkDistanceThreshold(opts.landmark_distance_m)
-        self.params.setDynamicOutlierRejectionThreshold(opts.outlier_px / fx)
+        self.params.setDynamicOutlierRejectionThreshold(opts.outlier_px)
 
-    def smart(self, obs: list[tuple[int, np.ndarray]]) -> gtsam.SmartProjectionPoseFactorCal3DS2:
-        """A smart factor on ``X(kf)`` for the observations ``[(kf, xy_norm (2,))]``."""
-        f = gtsam.SmartProjectionPoseFactorCal3DS2(self.noise, self.K, self.body_P_sensor,
-                                                   self.params)
-        for kf, xy in obs:
-            f.add(np.asarray(xy, dtype=float), X(kf))
+    def measure(self, xy_norm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The factors' measurements ``uv_px`` (N,2) of undistorted normalized coordinates
+        (N,2) (the camera model's distortion: ``distort(undistort(uv))`` is the tracker's
+        pixel to 1e-6 px), and ``usable`` (N,): False where GTSAM's ``calibrate``, which the
+        smart factor's triangulation calls, does not converge (a radtan point far outside the
+        image, a fisheye ray within 0.1 deg of 90 deg): its exception would fail the whole
+        smoother update."""
+        xy = np.asarray(xy_norm, dtype=float).reshape(-1, 2)
+        cam = self.camera
+        if cam.calib is None:
+            return cam.fx * xy, np.ones(len(xy), dtype=bool)
+        uv = distort(cam.calib, xy)
+        usable = np.isfinite(uv).all(axis=1)
+        for i in np.flatnonzero(usable):
+            try:
+                self.K.calibrate(uv[i])
+            except RuntimeError:
+                usable[i] = False
+        return uv, usable
+
+    def smart(self, obs: list[tuple[int, np.ndarray]]):
+        """A smart factor on ``X(kf)`` for the observations ``[(kf, uv_px (2,))]`` (usable
+        ones of :meth:`measure`)."""
+        f = self._factor(self.noise, self.K, self.body_P_sensor, self.params)
+        for kf, uv in obs:
+            f.add(np.asarray(uv, dtype=float), X(kf))
         return f
+
+
+def _gtsam_calibration(cam: EstimatorCamera):
+    """GTSAM's calibration of ``cam`` and the smart pose factor class that takes it."""
+    if cam.calib is None:
+        return (gtsam.Cal3_S2(cam.fx, cam.fx, 0.0, 0.0, 0.0),
+                gtsam.SmartProjectionPoseFactorCal3_S2)
+    fx, fy, cx, cy = (float(v) for v in cam.calib.intrinsics)
+    k = (float(v) for v in cam.calib.distortion[:4])
+    if cam.calib.distortion_model == DistortionModel.RADTAN:
+        return gtsam.Cal3DS2(fx, fy, 0.0, cx, cy, *k), gtsam.SmartProjectionPoseFactorCal3DS2
+    return gtsam.Cal3Fisheye(fx, fy, 0.0, cx, cy, *k), gtsam.SmartProjectionPoseFactorCal3Fisheye
 
 
 def nav_from_state(R_WB: np.ndarray, p_WB: np.ndarray, v_WB: np.ndarray) -> gtsam.NavState:

@@ -1,7 +1,7 @@
 """Feature tracks as smart factors in a fixed-lag window.
 
-A track is cut into *segments*, one ``SmartProjectionPoseFactorCal3DS2`` each
-(:class:`~lbdu_gtsam.smoother.graph.NormalizedCamera`). While a segment grows it
+A track is cut into *segments*, one smart factor each, on distorted pixels
+(:class:`~lbdu_gtsam.smoother.graph.SmartCamera`). While a segment grows it
 is removed and re-added with the new observation in the same update (the
 fixed-lag smoother's ``update`` takes no ``ISAM2UpdateParams``, so a grown smart
 factor cannot be announced as changed). When the segment's oldest keyframe
@@ -24,19 +24,20 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from lbdu_gtsam.smoother.graph import GraphOptions, NormalizedCamera
+from lbdu_gtsam.smoother.graph import GraphOptions, SmartCamera
 
 
 class SmartTracks:
     """Segment bookkeeping between the smoother's updates."""
 
-    def __init__(self, cam: NormalizedCamera, opts: GraphOptions) -> None:
+    def __init__(self, cam: SmartCamera, opts: GraphOptions) -> None:
         self.cam, self.opts = cam, opts
-        self.segment: dict[int, list[tuple[int, np.ndarray]]] = {}  # track -> [(kf, xy)]
+        self.segment: dict[int, list[tuple[int, np.ndarray]]] = {}  # track -> [(kf, uv_px)]
         self.factor: dict[int, int] = {}                            # track -> smoother index
         self.added: list[int] = []
         self.first = 0
-        self.stats = {"smart_factors_added": 0, "smart_factors_marginalized": 0}
+        self.stats = {"smart_factors_added": 0, "smart_factors_marginalized": 0,
+                      "observations_outside_camera_model": 0}
 
     def reset(self) -> None:
         """Forget every segment (after the window was rebuilt)."""
@@ -54,9 +55,13 @@ class SmartTracks:
             if self.factor.pop(tid, None) is not None:
                 self.stats["smart_factors_marginalized"] += 1
         remove, self.added = [], []
-        for tid, xy in obs:
+        uv, usable = self.cam.measure(np.array([xy for _, xy in obs]).reshape(-1, 2))
+        self.stats["observations_outside_camera_model"] += int(len(obs) - usable.sum())
+        for (tid, _), z, ok in zip(obs, uv, usable):
+            if not ok:
+                continue
             seg = self.segment.setdefault(tid, [])
-            seg.append((n, xy))
+            seg.append((n, z))
             if tid in self.factor:
                 remove.append(self.factor.pop(tid))
             if len(seg) >= self.opts.min_track_obs:
