@@ -26,7 +26,7 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, Innovations
 from lbdu_gtsam.msckf import update as upd
-from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise, transition
+from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
 from lbdu_gtsam.vision.motion import RestOptions, at_rest
 from lbdu_gtsam.vision.rig import EstimatorCamera
@@ -47,6 +47,7 @@ class MsckfOptions:
     filter would drift on the IMU alone (EuRoC starts with seconds standing still). ``store_cov`` keeps the
     full 15x15 IMU covariance per output in ``diagnostics['P_imu']`` (for NEES).
     The feature noise ``sigma_px`` is the camera's (``problem.options.camera``).
+    ``fej``: first-estimate Jacobians (OpenVINS' FEJ, :mod:`lbdu_gtsam.msckf.state`).
     """
 
     window: int = 10
@@ -56,6 +57,7 @@ class MsckfOptions:
     init_sigma: tuple[float, float, float, float, float] = (0.01, 0.05, 0.01, 0.01, 0.1)
     imu_gap_factor: float = 2.5
     store_cov: bool = False
+    fej: bool = False
 
 
 class _Timer:
@@ -132,7 +134,7 @@ class _Propagator:
         a = self.acc[ks_a] - bs_a[:, 3:]
         dR = so3.exp(w * h[:, None])
         R, v, p = integrate_nav(st.R_WB, st.v_WB, st.p_WB, w, a, h, dR)
-        Phi = transition(R[:-1], w, a, np.asarray(Fs), h, dR)
+        Phi = st.transition(R, v, p, w, a, np.asarray(Fs), h, dR)
         Qd = process_noise(R[:-1], self.psd[ks_a], self.walk, h)
         st.propagate_cov(Phi, Qd)
         st.R_WB, st.v_WB, st.p_WB, st.b = R[-1], v[-1], p[-1], np.asarray(b, dtype=float)
@@ -195,7 +197,7 @@ def run_msckf(problem: EstimationProblem) -> EstimatorResult:
                         opts.imu_gap_factor)
     P0 = np.diag(np.repeat(np.square(opts.init_sigma), 3))
     state = MsckfState(np.asarray(x0.R_WB, float), np.asarray(x0.v_WB, float),
-                       np.asarray(x0.p_WB, float), np.asarray(x0.b, float), P0)
+                       np.asarray(x0.p_WB, float), np.asarray(x0.b, float), P0, fej=opts.fej)
     timer = _Timer()
     prop = _Propagator(problem, state, timer)
 
@@ -402,7 +404,8 @@ def _update(state: MsckfState, tids: list[int], views: tuple[np.ndarray, np.ndar
     xy, W = a[..., 1:3], a[..., 3:].reshape(F, m, 2, 2)
     R_WB, p_WB = state.clone_R_WB[idx], state.clone_p_WB[idx]
     p_W, ok = upd.triangulate(*upd.camera_poses(R_WB, p_WB, T_BC), xy, valid)
-    r, H_x, H_f, ok_j = upd.feature_jacobians(R_WB, p_WB, T_BC, p_W, xy, valid)
+    r, H_x, H_f, ok_j = upd.feature_jacobians(R_WB, p_WB, T_BC, p_W, xy, valid,
+                                              state.linearization_poses(idx))
     ok &= ok_j
     diag["features_untriangulated"] += int(F - ok.sum())
     if not ok.any():

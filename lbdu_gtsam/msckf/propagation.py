@@ -98,3 +98,30 @@ def process_noise(R_WB: np.ndarray, noise_psd: np.ndarray, bias_walk_psd: np.nda
     Q[:, V, V] = np.einsum("nij,nj,nkj->nik", R_WB, noise_psd[:, 3:] * dt, R_WB)
     Q[:, 9 + np.arange(6), 9 + np.arange(6)] = bias_walk_psd[None, :] * dt
     return Q
+
+
+def transition_fej(R_lin: np.ndarray, v_lin: np.ndarray, p_lin: np.ndarray, R_end: np.ndarray,
+                   v_end: np.ndarray, p_end: np.ndarray, w_B: np.ndarray, a_B: np.ndarray,
+                   F_bb: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
+    """First-estimate ``Phi`` (n,15,15) (OpenVINS' FEJ): :func:`transition` at the steps'
+    first-estimate start ``R_lin (n,3,3), v_lin, p_lin (n,3)``, with its attitude column
+    written through the state itself, as the propagated end ``R_end, v_end, p_end``
+    (each step's own end, from the current estimate) minus that start:
+
+        Phi_thth = R_end^T R_lin,  Phi_vth = -[v_end - v_lin - g dt]x R_lin,
+        Phi_pth = -[p_end - p_lin - v_lin dt - 1/2 g dt^2]x R_lin.
+
+    Where the start is the current estimate these are the exact Jacobians of the
+    zero-order-hold step (``(R a dt)^ R = R a^ dt``). With them the global translation
+    and the yaw about gravity, ``N(x) = [[0, R^T g], [0, -v^ g], [I, -p^ g], 0, 0]``,
+    map exactly, ``Phi N(x_lin) = N(x_end)``, whatever the correction between the
+    first and the current estimate: these four directions stay unobservable.
+    """
+    Phi = transition(R_lin, w_B, a_B, F_bb, dt_s)
+    dt = dt_s[:, None]
+    dv = v_end - v_lin - G_W * dt
+    dp = p_end - p_lin - v_lin * dt - 0.5 * G_W * dt * dt
+    Phi[:, TH, TH] = np.swapaxes(R_end, -1, -2) @ R_lin
+    Phi[:, V, TH] = -so3.hat(dv) @ R_lin
+    Phi[:, P, TH] = -so3.hat(dp) @ R_lin
+    return Phi

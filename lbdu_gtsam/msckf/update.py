@@ -169,7 +169,8 @@ def _refine_inverse_depth(R_CA: np.ndarray, p_CA: np.ndarray, xy: np.ndarray,
 
 
 def feature_jacobians(R_WB: np.ndarray, p_WB: np.ndarray, T_BC: np.ndarray, p_W: np.ndarray,
-                      xy: np.ndarray, valid: np.ndarray | None = None
+                      xy: np.ndarray, valid: np.ndarray | None = None,
+                      lin: tuple[np.ndarray, np.ndarray] | None = None
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Residuals ``r`` (F,2m), clone Jacobians ``H_x`` (F,m,2,6), landmark Jacobians
     ``H_f`` (F,2m,3) and ``ok`` (F,): False where the landmark is behind one of the
@@ -178,24 +179,37 @@ def feature_jacobians(R_WB: np.ndarray, p_WB: np.ndarray, T_BC: np.ndarray, p_W:
     ``H_x[:, i]`` are view ``i``'s two rows on its own clone's ``[dtheta, dp]``; its
     rows on the other clones are zero, so only these blocks are formed.
     ``R_WB`` (F,m,3,3), ``p_WB`` (F,m,3), ``p_W`` (F,3), ``xy`` (F,m,2), ``valid`` (F,m).
+    ``lin``: the clone poses ``(R_WB, p_WB)`` to evaluate the Jacobians at (first
+    estimates, :class:`~lbdu_gtsam.msckf.state.MsckfState`); the residual is always
+    the estimate's. None: the Jacobians at the estimate too.
     """
     F, m = xy.shape[:2]
     valid = np.ones((F, m), bool) if valid is None else valid
+    p_B, inv, z, ok = _project(R_WB, p_WB, T_BC, p_W, valid)
+    r = (xy - z).reshape(F, -1)
+    if lin is not None:
+        R_WB, p_WB = lin
+        p_B, inv, z, ok_lin = _project(R_WB, p_WB, T_BC, p_W, valid)
+        ok &= ok_lin
+    # d z / d p_B = J_pi R_CB with J_pi = [I | -z] / Z.
+    R_CB = T_BC[:3, :3].T
+    J_pi_CB = (R_CB[:2] - z[..., None] * R_CB[2:]) * inv[..., None, None]
+    H_f = J_pi_CB @ np.swapaxes(R_WB, -1, -2)    # d z / d p_W
+    H_th = J_pi_CB @ so3.hat(p_B)                 # R = R^ Exp(dtheta): p_B ~ p_B + p_B^ dtheta
+    H_x = np.concatenate([H_th, -H_f], axis=-1)
+    return r, H_x, H_f.reshape(F, -1, 3), ok
+
+
+def _project(R_WB: np.ndarray, p_WB: np.ndarray, T_BC: np.ndarray, p_W: np.ndarray,
+             valid: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``p_B`` (F,m,3), ``1/Z`` (F,m) (1 behind the camera), ``z = (X/Z, Y/Z)`` (F,m,2) of
+    the landmarks in the views, and ``ok`` (F,): every valid view has it in front."""
     R_BC, p_BC = T_BC[:3, :3], T_BC[:3, 3]
-    R_BW = np.swapaxes(R_WB, -1, -2)
-    p_B = np.einsum("fmij,fmj->fmi", R_BW, p_W[:, None] - p_WB)
+    p_B = np.einsum("fmji,fmj->fmi", R_WB, p_W[:, None] - p_WB)
     p_C = (p_B - p_BC) @ R_BC
     front = (p_C[..., 2] > 0) & valid
-    ok = (front | ~valid).all(1)
     inv = 1.0 / np.where(front, p_C[..., 2], 1.0)
-    z = p_C[..., :2] * inv[..., None]
-    # d z / d p_B = J_pi R_CB with J_pi = [I | -z] / Z.
-    R_CB = R_BC.T
-    J_pi_CB = (R_CB[:2] - z[..., None] * R_CB[2:]) * inv[..., None, None]
-    H_f = J_pi_CB @ R_BW                        # d z / d p_W
-    H_th = J_pi_CB @ so3.hat(p_B)               # R = R^ Exp(dtheta): p_B ~ p_B + p_B^ dtheta
-    H_x = np.concatenate([H_th, -H_f], axis=-1)
-    return (xy - z).reshape(F, -1), H_x, H_f.reshape(F, -1, 3), ok
+    return p_B, inv, p_C[..., :2] * inv[..., None], (front | ~valid).all(1)
 
 
 def whiten(W: np.ndarray, r: np.ndarray, H_x: np.ndarray,
