@@ -181,3 +181,32 @@ def test_fej_keeps_four_unobservable_directions_and_without_it_fewer():
         assert s[-dim - 1] > 1e-6 * s[0]
         if fej:
             np.testing.assert_allclose(O @ N, 0.0, atol=1e-9 * s[0])
+
+
+def _filter_errors(s, fej: bool, sigma_px: float):
+    """The MSCKF's (M,15) errors on ``msckf_synth`` data from the true start."""
+    from lbdu_gtsam.estimator import EstimationProblem, InitialState
+    from lbdu_gtsam.imu_model import bind_raw
+    from lbdu_gtsam.msckf import MsckfOptions, run_msckf
+    from lbdu_gtsam.options import CameraOptions, EstimatorOptions
+
+    x0 = InitialState(int(s.seq.imu.t_ns[0]), s.R_WB[0], s.v_WB[0], s.p_WB[0], s.b[0])
+    opts = EstimatorOptions(msckf=MsckfOptions(fej=fej), camera=CameraOptions(sigma_px=sigma_px))
+    res = run_msckf(EstimationProblem(s.seq, bind_raw(s.seq.imu, s.seq.noise), s.tracks, x0, opts))
+    k = np.searchsorted(s.seq.imu.t_ns, res.t_ns)
+    R = so3.quat_to_matrix(res.q_WB_wxyz)
+    return res, np.c_[so3.log(np.swapaxes(R, 1, 2) @ s.R_WB[k]), s.p_WB[k] - res.p_WB]
+
+
+def test_filter_with_fej_tracks_noise_free_data_exactly_and_noisy_data_as_well():
+    """On data the filter models exactly (``msckf_synth``), FEJ changes nothing where the
+    estimate is the truth; with noise it tracks as well as without (here 10 s)."""
+    import msckf_synth
+
+    s = msckf_synth.make(5.0, seed=3, sigma_px=0.0, imu_noise=False, n_landmarks=400)
+    res, e = _filter_errors(s, True, 0.1)
+    assert res.diagnostics["features_used"] > 100 and np.abs(e).max() < 1e-9
+    s = msckf_synth.make(10.0, seed=4, sigma_px=1.0, n_landmarks=600)
+    pos = {fej: np.sqrt(np.mean(np.sum(_filter_errors(s, fej, 1.0)[1][:, 3:] ** 2, 1)))
+           for fej in (False, True)}
+    assert pos[True] < 0.1 and pos[True] < 1.5 * pos[False], pos
