@@ -123,3 +123,23 @@ def test_observations_gtsam_cannot_undistort_are_left_out(calib, x_out):
     assert usable.tolist() == [True, True, True, False]
     with pytest.raises(RuntimeError):
         cam.K.calibrate(uv[3])
+
+
+def test_refined_landmarks_bring_the_error_towards_the_projected_residual():
+    """``2 error`` at the smart factor's point is at least the point-free ``|b|^2``, with
+    equality at the reprojection optimum. Off axis in the fisheye GTSAM's DLT point is far
+    from it; the refined one (``refine_landmarks``) much closer."""
+    calib = TUMVI_CAM0
+    est_cam = EstimatorCamera(calib.T_BC, float(calib.intrinsics[0]), calib, 1.0)
+    excess = {}
+    for refine in (False, True):
+        cam = SmartCamera(est_cam, GraphOptions(refine_landmarks=refine))
+        total = 0.0
+        for seed in range(20):
+            rng = np.random.default_rng(seed)
+            R_WB, p_WB, uv = _feature(calib, rng, m=6)
+            _, b, chi2 = _smart(cam, R_WB, p_WB, uv + rng.normal(0, 1.0, uv.shape))
+            assert chi2 >= b @ b - 1e-9
+            total += chi2 - b @ b
+        excess[refine] = total
+    assert excess[True] < 0.75 * excess[False], excess
