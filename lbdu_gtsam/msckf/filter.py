@@ -47,7 +47,10 @@ class MsckfOptions:
     filter would drift on the IMU alone (EuRoC starts with seconds standing still). ``store_cov`` keeps the
     full 15x15 IMU covariance per output in ``diagnostics['P_imu']`` (for NEES).
     The feature noise ``sigma_px`` is the camera's (``problem.options.camera``).
-    ``fej``: first-estimate Jacobians (OpenVINS' FEJ, :mod:`lbdu_gtsam.msckf.state`).
+    ``fej``: first-estimate Jacobians (OpenVINS' FEJ, :mod:`lbdu_gtsam.msckf.state`). Off
+    by default: on 60 s of EuRoC V1_03, V2_02 and MH_04 (3 seeds, simulated tracks) it
+    halves the mean orientation NEES with datasheet noise (109 -> 56; position 159 -> 162),
+    but with the densities x10 it raises the position NEES on all three (mean 6.7 -> 8.5).
     """
 
     window: int = 10

@@ -79,7 +79,8 @@ class GraphOptions:
     # Smart factors' landmark: GTSAM's DLT on undistorted rays, then (True) refined on the
     # pixel reprojection error (``enableEPI``). The DLT weighs rays as a pinhole does, far
     # from what a fisheye's pixel noise gives off axis: on TUM-VI room2 (30 s, IMU noise
-    # x10) the batch's vision chi2/dof was 1.58 with the DLT point, 1.12 refined.
+    # x10) the batch's vision chi2/dof was 1.58 with the DLT point, 1.12 refined. It costs
+    # the smoother about a quarter of its speed (room2, V1_03: 2.8 -> 2.2, 5.0 -> 3.8 x RT).
     refine_landmarks: bool = True
     landmark_distance_m: float = 20.0
     min_track_obs: int = 3
