@@ -109,7 +109,8 @@ def test_noisy_whitened_residuals_agree(calib):
     assert chi2 >= b @ b - 1e-9   # the triangulated point's error: at least the projected
 
 
-@pytest.mark.parametrize("calib, x_out", [(EUROC_CAM0, 2.0), (TUMVI_CAM0, np.tan(np.deg2rad(89.99)))],
+@pytest.mark.parametrize("calib, x_out",
+                         [(EUROC_CAM0, 2.0), (TUMVI_CAM0, np.tan(np.deg2rad(89.99)))],
                          ids=["radtan", "equidistant"])
 def test_observations_gtsam_cannot_undistort_are_left_out(calib, x_out):
     """A pixel GTSAM's ``calibrate`` does not converge on (a radtan point far outside the
