@@ -4,7 +4,6 @@ propagation; its minimizer against planted densities at rest and along a simulat
 trajectory."""
 
 import numpy as np
-import pytest
 import torch
 
 from lbdu_gtsam.preintegration import preintegrate

@@ -28,7 +28,7 @@ from lbdu_gtsam.estimator import (Divergence, DivergenceKind, EstimationProblem,
                                   EstimatorResult, Innovations)
 from lbdu_gtsam.imu_gaps import ImuGap, bridge_psd
 from lbdu_gtsam.msckf import update as upd
-from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise, transition
+from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
 from lbdu_gtsam.progress import progress
 from lbdu_gtsam.types import seconds
@@ -51,6 +51,10 @@ class MsckfOptions:
     filter would drift on the IMU alone (EuRoC starts with seconds standing still). ``store_cov`` keeps the
     full 15x15 IMU covariance per output in ``diagnostics['P_imu']`` (for NEES).
     The feature noise ``sigma_px`` is the camera's (``problem.options.camera``).
+    ``fej``: first-estimate Jacobians (OpenVINS' FEJ, :mod:`lbdu_gtsam.msckf.state`). Off
+    by default: on 60 s of EuRoC V1_03, V2_02 and MH_04 (3 seeds, simulated tracks) it
+    halves the mean orientation NEES with datasheet noise (109 -> 56; position 159 -> 162),
+    but with the densities x10 it raises the position NEES on all three (mean 6.7 -> 8.5).
     """
 
     window: int = 10
@@ -59,6 +63,7 @@ class MsckfOptions:
     chi2_gate: bool = True
     init_sigma: tuple[float, float, float, float, float] = (0.01, 0.05, 0.01, 0.01, 0.1)
     store_cov: bool = False
+    fej: bool = False
 
 
 class _Timer:
@@ -143,7 +148,7 @@ class _Propagator:
         a = self.acc[ks_a] - bs_a[:, 3:]
         dR = so3.exp(w * h[:, None])
         R, v, p = integrate_nav(st.R_WB, st.v_WB, st.p_WB, w, a, h, dR)
-        Phi = transition(R[:-1], w, a, np.asarray(Fs), h, dR)
+        Phi = st.transition(R, v, p, w, a, np.asarray(Fs), h, dR)
         psd = self.psd[ks_a]
         if self.gap_k:
             gap = np.isin(ks_a, list(self.gap_k))
@@ -253,7 +258,8 @@ class _Run:
         x0 = problem.x0
         P0 = np.diag(np.repeat(np.square(opts.init_sigma), 3))
         self.state = MsckfState(np.asarray(x0.R_WB, float), np.asarray(x0.v_WB, float),
-                                np.asarray(x0.p_WB, float), np.asarray(x0.b, float), P0)
+                                np.asarray(x0.p_WB, float), np.asarray(x0.b, float), P0,
+                                fej=opts.fej)
         self.timer = _Timer()
         t_start = time.perf_counter()
         self.prop = _Propagator(problem, self.state, self.timer)
@@ -471,7 +477,8 @@ def _update(state: MsckfState, tids: list[int], views: tuple[np.ndarray, np.ndar
     xy, W = a[..., 1:3], a[..., 3:].reshape(F, m, 2, 2)
     R_WB, p_WB = state.clone_R_WB[idx], state.clone_p_WB[idx]
     p_W, ok = upd.triangulate(*upd.camera_poses(R_WB, p_WB, T_BC), xy, valid)
-    r, H_x, H_f, ok_j = upd.feature_jacobians(R_WB, p_WB, T_BC, p_W, xy, valid)
+    r, H_x, H_f, ok_j = upd.feature_jacobians(R_WB, p_WB, T_BC, p_W, xy, valid,
+                                              state.linearization_poses(idx))
     ok &= ok_j
     diag["features_untriangulated"] += int(F - ok.sum())
     if not ok.any():

@@ -41,7 +41,7 @@ from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, Reset
 from lbdu_gtsam.factors.preintegration import from_gtsam_bias, to_gtsam_bias
 from lbdu_gtsam.progress import progress
-from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, NormalizedCamera,
+from lbdu_gtsam.smoother.graph import (GraphOptions, ImuLink, SmartCamera,
                                        implausible_state, keyframe_schedule, nav_from_state,
                                        prior_factors, resolve_imu_factor, rest_factors,
                                        rest_keyframes)
@@ -297,9 +297,9 @@ def _one_line(e: Exception) -> str:
     return " ".join(str(e).split()).split(" Thrown when")[0][:160]
 
 
-def camera_for(problem: EstimationProblem, opts: GraphOptions) -> NormalizedCamera:
+def camera_for(problem: EstimationProblem, opts: GraphOptions) -> SmartCamera:
     """The vision factors' camera (:meth:`EstimationProblem.camera`)."""
-    return NormalizedCamera(problem.camera("the smoother's vision factors"), opts)
+    return SmartCamera(problem.camera("the smoother's vision factors"), opts)
 
 
 def marginal_variances(smoother: gtsam.IncrementalFixedLagSmoother, n: int,
