@@ -12,16 +12,17 @@ every pair of samples) and the bias is held, but the held sample says little
 about the motion over a long interval, so its noise density is replaced by the
 bridge's: an attitude random walk of :data:`BRIDGE_GYRO_PSD` and a velocity
 random walk of :data:`BRIDGE_ACCEL_PSD` (white rate and acceleration errors),
-i.e. after a gap of ``T`` s ``sigma_theta = 0.1 sqrt(T)`` rad and
-``sigma_v = 0.5 sqrt(T)`` m/s, ``sigma_p = 0.5 sqrt(T^3 / 3)`` m: 0.07 rad,
-0.35 m/s, 0.1 m for 0.5 s. The MSCKF uses these densities in its process noise
-(its covariance grows by the unpropagated interval); the smoother in the
-preintegrated IMU factor across the gap, which becomes a weak motion prior that
-vision re-anchors. The values were set on MH_04 (0.5 s gap 20 s in, 40 s run,
-simulated tracks): looser densities (0.25, 1.0) made the smoother's one
-Gauss-Newton step per keyframe leave its basin after the gap (a window reset),
-(0.5, 2.0) made it diverge; with these both estimators stay within 2.4 times
-their gap-free APE (``tests/test_imu_gaps.py``).
+i.e. after a gap of ``T`` s ``sigma_theta = 0.2 sqrt(T)`` rad and
+``sigma_v = sqrt(T)`` m/s, ``sigma_p = sqrt(T^3 / 3)`` m: 0.14 rad, 0.71 m/s,
+0.2 m for 0.5 s. The MSCKF uses these densities in its process noise (its
+covariance grows by the unpropagated interval); the smoother in the preintegrated
+IMU factor across the gap, which becomes a weak motion prior that vision
+re-anchors. The values were set on MH_04 (0.5 s gap 20 s in, 40 s run, simulated
+tracks) with the smoother's vision on distorted pixels: tighter densities (0.1,
+0.5) and (0.05, 0.25) let the held sample pull the accel bias past its plausible
+range (a window reset, 187 of them for the tighter), (0.1, 1.0) kept the smoother
+at 4.4 times its gap-free APE; with these the MSCKF stays at 1.53 and the smoother
+at 1.93 times their gap-free APE (``tests/test_imu_gaps.py``).
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.types import seconds
 
 IMU_GAP_PERIODS = 5.0
-BRIDGE_GYRO_PSD = 0.1 ** 2    # (rad/s)^2/Hz
-BRIDGE_ACCEL_PSD = 0.5 ** 2   # (m/s^2)^2/Hz
+BRIDGE_GYRO_PSD = 0.2 ** 2    # (rad/s)^2/Hz
+BRIDGE_ACCEL_PSD = 1.0 ** 2   # (m/s^2)^2/Hz
 
 
 @dataclass(frozen=True)
