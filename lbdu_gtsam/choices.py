@@ -131,3 +131,10 @@ class OpenLoopMode(Choice):
     RAW_STATIC = "raw-static"
     LINEAR = "linear"
     LEARNED = "learned"
+
+
+class RolloutScheme(Choice):
+    """How :meth:`lbdu_gtsam.models.BiasODE.rollout_half` evaluates the Euler recursion:
+    batched fixed-point iteration (training's default) or sample by sample (the reference)."""
+    PICARD = "picard"
+    SEQUENTIAL = "sequential"

@@ -39,7 +39,8 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from lbdu_gtsam.choices import OdeInput
+from lbdu_gtsam.choices import OdeInput, RolloutScheme
+from lbdu_gtsam.preintegration import partial_sums
 
 
 @dataclass
@@ -129,13 +130,6 @@ class BiasHalf(enum.IntEnum):
     ACCEL = 1
 
 
-class RolloutScheme(str, enum.Enum):
-    """How :meth:`BiasODE.rollout_half` evaluates the Euler recursion."""
-
-    PICARD = "picard"          # batched fixed-point iteration (training's default)
-    SEQUENTIAL = "sequential"  # sample by sample (the reference)
-
-
 @dataclass(frozen=True)
 class RolloutKernels:
     """How a rollout is computed; every choice gives the same Euler sequence up to
@@ -222,7 +216,7 @@ class BiasODE(nn.Module):
         with torch.no_grad():
             b = b0.expand(*zs.shape[:-1], 3)
             for _ in range(k.max_iters):
-                b_next = b0 + _exclusive_cumsum(self.half_rate(half, b, zs, net) * h)
+                b_next = b0 + partial_sums(self.half_rate(half, b, zs, net) * h)[..., :-1, :]
                 done = bool((b_next - b).abs().max() <= tol)
                 b = b_next
                 if done:
@@ -231,7 +225,7 @@ class BiasODE(nn.Module):
                 return self.rollout_sequential(half, b0[..., 0, :], zs, dt, net)
         f = self.half_rate(half, b, zs, net)
         for _ in range(k.grad_iters):
-            b = b0 + _exclusive_cumsum(f * h)
+            b = b0 + partial_sums(f * h)[..., :-1, :]
             f = self.half_rate(half, b, zs, net)
         return b, f
 
@@ -247,12 +241,6 @@ class BiasODE(nn.Module):
             fs.append(f)
             b = b + f * dt[..., k, None]
         return torch.stack(bs, -2), torch.stack(fs, -2)
-
-
-def _exclusive_cumsum(x: torch.Tensor) -> torch.Tensor:
-    """``y_k = sum_{j<k} x_j`` along dim -2 (``y_0 = 0``)."""
-    c = torch.cumsum(x, -2)
-    return torch.cat([torch.zeros_like(c[..., :1, :]), c[..., :-1, :]], -2)
 
 
 class UncertaintyNet(nn.Module):

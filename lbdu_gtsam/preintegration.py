@@ -76,9 +76,9 @@ def preintegrate(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
     eye = torch.eye(3, dtype=w.dtype, device=w.device).expand(*batch, 1, 3, 3)
     R = torch.cat([eye, prefix_products(dRk)], -3)          # (..., N+1, 3, 3)
     Ra = (R[..., :-1, :, :] @ a[..., None])[..., 0]         # R_k a_k
-    v = _inclusive_from_zero(Ra * h)
-    p = _inclusive_from_zero(v[..., :-1, :] * h + 0.5 * Ra * h * h)
-    t = _inclusive_from_zero(dt[..., None])[..., 0]
+    v = partial_sums(Ra * h)
+    p = partial_sums(v[..., :-1, :] * h + 0.5 * Ra * h * h)
+    t = partial_sums(dt[..., None])[..., 0]
     cov = None
     if noise_psd is not None:
         A, Q = _error_transition(R[..., :-1, :, :], a, phi, h, noise_psd)
@@ -96,8 +96,8 @@ def prefix_products(M: torch.Tensor) -> torch.Tensor:
     return P
 
 
-def _inclusive_from_zero(x: torch.Tensor) -> torch.Tensor:
-    """(..., N, d) increments -> (..., N+1, d) partial sums starting at 0."""
+def partial_sums(x: torch.Tensor) -> torch.Tensor:
+    """(..., N, d) increments -> (..., N+1, d) partial sums ``sum_{j<k} x_j``, from 0."""
     return torch.cat([torch.zeros_like(x[..., :1, :]), torch.cumsum(x, -2)], -2)
 
 

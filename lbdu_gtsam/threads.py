@@ -26,15 +26,14 @@ def user_threads() -> dict[str, str]:
     return {k: os.environ[k] for k in THREAD_VARS if k in os.environ}
 
 
-def configure_threads() -> str:
-    """Apply the default unless the user chose; returns a one-line description.
+def configure_threads() -> None:
+    """Apply the default unless the user chose.
 
     Sets the variables (read by torch and GTSAM's OpenMP when they load, and by
     child processes) and limits the BLAS/OpenMP pools already loaded (numpy's
     OpenBLAS) through threadpoolctl."""
-    chosen = user_threads()
-    if chosen:
-        return "threads: " + ", ".join(f"{k}={v}" for k, v in chosen.items()) + " (yours)"
+    if user_threads():
+        return
     os.environ.update({k: str(DEFAULT_THREADS) for k in THREAD_VARS})
     from threadpoolctl import threadpool_limits
 
@@ -42,7 +41,6 @@ def configure_threads() -> str:
     if "torch" in sys.modules:  # loaded before the variables were set
         import torch
         torch.set_num_threads(DEFAULT_THREADS)
-    return f"threads: {DEFAULT_THREADS} (lbdu default; set {THREAD_VARS[0]} to choose)"
 
 
 @contextmanager

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from lbdu_gtsam.imu_model import LearnedBiasDynamics, imu_inputs
-from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels, RolloutScheme
+from lbdu_gtsam.choices import RolloutScheme
+from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels
 from lbdu_gtsam.preintegration import preintegrate, preintegrate_sequential, prefix_products
 from lbdu_gtsam.training import trainer
 from lbdu_gtsam.training.data import TrainSeq

@@ -45,7 +45,8 @@ import torch
 
 from lbdu_gtsam.imu_model import ode_measurements
 from lbdu_gtsam.model_dir import save_model
-from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels, RolloutScheme
+from lbdu_gtsam.choices import RolloutScheme
+from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels
 from lbdu_gtsam.types import ImuNoise
 from lbdu_gtsam.training import horizons, losses
 from lbdu_gtsam.training.data import TrainSeq, initial_bias, input_stats
@@ -262,7 +263,7 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
 def frozen_bias(model: ImuModel, stage: str, s: torch.Tensor, dt: torch.Tensor,
                 b_start: torch.Tensor, kernels: RolloutKernels = RolloutKernels()) -> torch.Tensor:
     """Bias (B, L, 6) of chunks with inputs ``s`` (B, L, 12) from ``b_start`` (B, 6) for
-    the halves that ``stage`` does not train, without gradient (float64 rollout): stage 1
+    the halves that ``stage`` does not train, without gradient (``kernels``): stage 1
     holds the accel bias at its start value (its rotation loss does not read it), stage
     2 rolls the frozen gyro half, stage 3 both. The trained half's columns are unused."""
     with torch.no_grad():
