@@ -96,11 +96,6 @@ def load_estimator(name: str) -> Callable[[EstimationProblem], EstimatorResult]:
     return getattr(importlib.import_module(module), func)
 
 
-def _is_eqvio_csv(path: Path) -> bool:
-    with open(path) as f:
-        return f.readline().lstrip().startswith("row_type")
-
-
 def make_tracks(seq: Sequence, vision: str, seed: int,
                 distortion: str | None = None) -> tuple[object, dict]:
     """Tracks for ``--vision`` and notes: ``simulate``, ``tracks:FILE`` (saved tracks
@@ -130,8 +125,8 @@ def make_tracks(seq: Sequence, vision: str, seed: int,
         if not path.is_file():
             raise DataError(path, "file not found (expected saved tracks .npz/.csv or an "
                             "EqVIO csv)")
-        if path.suffix == ".csv" and _is_eqvio_csv(path):
-            from lbdu_gtsam.vision.eqvio import read_eqvio_tracks
+        from lbdu_gtsam.vision.eqvio import is_eqvio_csv, read_eqvio_tracks
+        if is_eqvio_csv(path):
             tracks, meta = read_eqvio_tracks(path, calib=calib, cam_t_ns=seq.cam_t_ns)
             return tracks, {"vision": f"eqvio:{path}", "T_BC_file": meta["T_BC"]}
         from lbdu_gtsam.vision.store import load_tracks

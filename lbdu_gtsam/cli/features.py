@@ -181,16 +181,10 @@ def _show(args: argparse.Namespace) -> int:
 
 def _read_any_tracks(path: Path, seq):
     """Saved tracks or an EqVIO csv (told apart by its first column, ``row_type``)."""
+    from lbdu_gtsam.vision.eqvio import is_eqvio_csv, read_eqvio_tracks
     from lbdu_gtsam.vision.store import load_tracks
 
-    if path.suffix != ".csv" or not _first_line(path).lstrip().startswith("row_type"):
+    if not is_eqvio_csv(path):
         return load_tracks(path)
-    from lbdu_gtsam.vision.eqvio import read_eqvio_tracks
-
     return read_eqvio_tracks(path, calib=seq.calib if seq else None,
                              cam_t_ns=seq.cam_t_ns if seq else None)[0]
-
-
-def _first_line(path: Path) -> str:
-    with open(path, errors="replace") as f:
-        return f.readline()

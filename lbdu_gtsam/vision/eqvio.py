@@ -27,6 +27,14 @@ _COLUMNS = ("row_type", "t_abs", "frame_idx", "landmark_id", "u_norm", "v_norm",
 SNAP_TOLERANCE_NS = 1_000_000  # a frame stamp must lie this close to a camera stamp
 
 
+def is_eqvio_csv(path: Path) -> bool:
+    """Whether ``path`` is an EqVIO csv (its first column is ``row_type``), not saved tracks."""
+    if Path(path).suffix != ".csv":
+        return False
+    with open(path, errors="replace") as f:
+        return f.readline().lstrip().startswith("row_type")
+
+
 def read_eqvio_tracks(csv_path: str | Path, *, calib: CameraCalib | None = None,
                       cam_t_ns: np.ndarray | None = None) -> tuple[FeatureTracks, dict[str, Any]]:
     """Tracks and meta settings of an EqVIO CSV.
