@@ -25,6 +25,7 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimatorResult
 from lbdu_gtsam.eval.metrics import AlignedPair, aligned_pair
+from lbdu_gtsam.io.atomic import atomic_path
 from lbdu_gtsam.types import GroundTruth, Sequence
 
 DPI = 100
@@ -193,5 +194,6 @@ def write_run_figures(v: RunView, trajectory_png: Path, errors_png: Path) -> lis
     paths = [Path(trajectory_png), Path(errors_png)]
     for fig, path in zip((trajectory_figure(v), errors_figure(v)), paths):
         path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=DPI)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=DPI)
     return paths

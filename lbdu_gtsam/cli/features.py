@@ -173,8 +173,11 @@ def _show(args: argparse.Namespace) -> int:
     title = (f"{path.name}: frame {ft.frame}, {t_s:.2f} s from the start\n"
              f"{len(ft.track_ids)} tracks, trails of up to {args.trail} frames; "
              + ("over its camera image" if image is not None else "no image of this frame"))
+    from lbdu_gtsam.io.atomic import atomic_path
+
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    frame_figure(ft, image, size, title).savefig(args.out)
+    with atomic_path(args.out) as tmp:
+        frame_figure(ft, image, size, title).savefig(tmp)
     print(f"{args.out}: {title.replace(chr(10), '; ')}")
     return 0
 
