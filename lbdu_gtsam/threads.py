@@ -1,11 +1,11 @@
 """The thread pools every ``lbdu`` command starts with, chosen by measurement.
 
-The estimators multiply small matrices and training evaluates small networks, so
-neither gains from a second BLAS/OpenMP thread, and on a busy 2-core machine the
-default pools (one spinning thread per core) cost 2-50x: ``lbdu run --estimator
-msckf`` on 30 s of V2_02 took 18.0 s beside a busy loop against 8.5 s with one
-BLAS thread, and ``lbdu bench train`` measures torch's two threads against one
-(README, Benchmarks). So every command runs with one thread unless the user set
+The estimators multiply small matrices and training evaluates small networks. On an
+idle 2-core box a second thread gains training 4-44 % of wall time for twice the
+CPU; beside any other job the default pools (one spinning thread per core) lose
+2-13x in training and up to 20x in the MSCKF (``lbdu bench train``; ``lbdu run
+--estimator msckf`` on 30 s of V2_02: 0.8x real time with two threads, 10-17x with
+one; README, Benchmarks). So every command runs with one thread unless the user set
 one of :data:`THREAD_VARS` (an explicit setting always wins), and the experiment
 executor's workers get one thread each (:func:`single_threaded_env`).
 """

@@ -8,7 +8,8 @@ from the same weights: with :data:`~lbdu_gtsam.training.trainer.REFERENCE_KERNEL
 the wall clock and per CPU-second (per core), their ratio, and the relative
 difference of the loss after the last step. Then the default kernels once per
 torch thread count, alone and beside one competing CPU-bound process, which is how
-``lbdu train`` chooses its thread default (:data:`DEFAULT_THREADS`).
+the thread default of every command was chosen
+(:data:`lbdu_gtsam.threads.DEFAULT_THREADS`).
 
 The untrained ODE's last layers are zero (a constant bias, which the batched
 rollout settles in one iteration), so without ``--model`` the bias MLPs' output
