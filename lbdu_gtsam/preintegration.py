@@ -81,7 +81,7 @@ def preintegrate(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
     t = partial_sums(dt[..., None])[..., 0]
     cov = None
     if noise_psd is not None:
-        A, Q = _error_transition(R[..., :-1, :, :], a, phi, h, noise_psd)
+        A, Q = _error_transition(R[..., :-1, :, :], a, phi, dRk, h, noise_psd)
         cov = _propagate_cov(A, Q, cov0)
     return Preintegrated(R, v, p, t, cov)
 
@@ -101,8 +101,9 @@ def partial_sums(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.zeros_like(x[..., :1, :]), torch.cumsum(x, -2)], -2)
 
 
-def _error_transition(R: torch.Tensor, a: torch.Tensor, phi: torch.Tensor, h: torch.Tensor,
-                      noise_psd: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _error_transition(R: torch.Tensor, a: torch.Tensor, phi: torch.Tensor, dRk: torch.Tensor,
+                      h: torch.Tensor, noise_psd: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-sample ``A_k`` (..., N, 9, 9) and ``B_k Q_k B_k^T`` (S.., N, 9, 9) of the
     covariance recursion (module doc), all samples at once."""
     batch_n = a.shape[:-1]
@@ -110,7 +111,7 @@ def _error_transition(R: torch.Tensor, a: torch.Tensor, phi: torch.Tensor, h: to
     eye3 = torch.eye(3, dtype=a.dtype, device=a.device)
     RaX = R @ torch_so3.hat(a)
     A = torch.eye(9, dtype=a.dtype, device=a.device).repeat(*batch_n, 1, 1)
-    A[..., 0:3, 0:3] = torch_so3.exp(phi).transpose(-1, -2)
+    A[..., 0:3, 0:3] = dRk.transpose(-1, -2)
     A[..., 3:6, 0:3] = -RaX * hh
     A[..., 6:9, 0:3] = -0.5 * RaX * hh * hh
     A[..., 6:9, 3:6] = eye3 * hh
