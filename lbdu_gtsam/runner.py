@@ -224,9 +224,9 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     problem, notes = build_problem(cfg, seq)
     t_build = time.perf_counter() - t0
     estimator = load_estimator(cfg.estimator)
-    t1 = time.perf_counter()
+    t1, cpu1 = time.perf_counter(), time.process_time()
     result = estimator(problem)
-    t_run = time.perf_counter() - t1
+    t_run, cpu_run = time.perf_counter() - t1, time.process_time() - cpu1
     if len(result.t_ns) == 0:
         if result.stopped is not None:
             raise DataError(cfg.estimator, f"stopped before its first estimate: {result.stopped}")
@@ -246,8 +246,9 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     if result.cov_diag is not None and "ape_m" in metrics:
         metrics.update(_mean_nees(problem.seq, result))
     span_s = result.span_s(problem.x0.t_ns)
-    timing = dict(result.timing_s, build_s=t_build, estimator_s=t_run, span_s=span_s,
-                  realtime_factor=span_s / t_run if t_run > 0 else None)
+    timing = dict(result.timing_s, build_s=t_build, estimator_s=t_run, estimator_cpu_s=cpu_run,
+                  span_s=span_s, realtime_factor=span_s / t_run if t_run > 0 else None,
+                  realtime_factor_cpu=span_s / cpu_run if cpu_run > 0 else None)
     from lbdu_gtsam.config import run_config_dict, write_config
 
     config = run_config_dict(cfg)

@@ -19,11 +19,23 @@ from typing import Iterator
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 DEFAULT_THREADS = 1
+# The thread variables as the user gave them, before configure_threads set the default.
+_given: dict[str, str] | None = None
 
 
 def user_threads() -> dict[str, str]:
-    """The thread variables the user set."""
+    """The thread variables the user set (not the default this module applied)."""
+    if _given is not None:
+        return dict(_given)
     return {k: os.environ[k] for k in THREAD_VARS if k in os.environ}
+
+
+def environment_as_given() -> dict[str, str]:
+    """``os.environ`` without the default thread variables this process applied: the
+    environment a child ``lbdu`` command would get from the user's own shell."""
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_VARS}
+    env.update(user_threads())
+    return env
 
 
 def configure_threads() -> None:
@@ -32,7 +44,9 @@ def configure_threads() -> None:
     Sets the variables (read by torch and GTSAM's OpenMP when they load, and by
     child processes) and limits the BLAS/OpenMP pools already loaded (numpy's
     OpenBLAS) through threadpoolctl."""
-    if user_threads():
+    global _given
+    _given = user_threads()
+    if _given:
         return
     os.environ.update({k: str(DEFAULT_THREADS) for k in THREAD_VARS})
     from threadpoolctl import threadpool_limits

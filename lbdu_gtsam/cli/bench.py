@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from lbdu_gtsam.cli.args import positive_float, positive_int
+
 # name -> "module:function"; each function takes the parsed args and prints its table.
 BENCHES: dict[str, str] = {
     "msckf": "lbdu_gtsam.msckf.bench:bench",
@@ -22,6 +24,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--preset", default="cpu-quick", help="train: the training preset")
     p.add_argument("--steps", type=int, default=4, help="train: Adam steps per measured row")
+    p.add_argument("--duration", type=positive_float, metavar="S",
+                   help="msckf: the sequence's first S s (as `lbdu run --duration S`)")
+    p.add_argument("--repeats", type=positive_int, default=3,
+                   help="msckf: bench and `lbdu run` runs, alternating (default 3)")
     p.set_defaults(func=run)
 
 
