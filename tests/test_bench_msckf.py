@@ -3,8 +3,18 @@ that run with the environment the user gave (not the default this process applie
 
 import json
 
+import pytest
+
 from lbdu_gtsam import threads
 from lbdu_gtsam.cli import main
+from lbdu_gtsam.sim.simulate import simulate
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "seq"
+    simulate(out, duration_s=4.0, seed=3)
+    return out
 
 
 def test_environment_as_given_drops_only_the_applied_default(monkeypatch):
@@ -25,9 +35,8 @@ def test_environment_as_given_drops_only_the_applied_default(monkeypatch):
     assert threads.user_threads() == {"OPENBLAS_NUM_THREADS": "2"}
 
 
-def test_bench_msckf_times_lbdu_run_on_the_same_segment(euroc_root, capsys):
-    seq = euroc_root / "V1_01_easy"
-    assert main(["bench", "msckf", "--data", str(seq), "--duration", "2",
+def test_bench_msckf_times_lbdu_run_on_the_same_segment(sim_dir, capsys):
+    assert main(["bench", "msckf", "--data", str(sim_dir), "--duration", "2",
                  "--repeats", "1", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     bench, user = r["bench"][0]["runs"]["raw"], r["lbdu_run"][0]
