@@ -181,10 +181,12 @@ def plan(exp: Experiment, sequences: dict[str, dict], estimators: list[str], rep
 def parse_models(specs: list[str] | None) -> dict[str, str]:
     """``--model DIR`` (every dataset) or ``--model DATASET=DIR`` (repeatable) -> {dataset|'*': dir}."""
     from lbdu_gtsam.model_dir import load_model
+    from lbdu_gtsam.pretrained import resolve_model
 
     models: dict[str, str] = {}
     for spec in specs or []:
-        key, _, path = spec.rpartition("=") if "=" in spec else ("*", "", spec)
+        key, _, name = spec.rpartition("=") if "=" in spec else ("*", "", spec)
+        path = resolve_model(name)
         load_model(path)  # a DataError now rather than in every cell
         models[key] = str(Path(path).resolve())
     return models

@@ -159,7 +159,10 @@ def to_run_config(rf: RunFile):
 
     if rf.data is None:
         raise DataError("--data", "no sequence given: pass --data or set data: in --config")
-    return RunConfig(data=rf.data, estimator=rf.estimator, model=rf.imu.model, bias=rf.imu.bias,
+    from lbdu_gtsam.pretrained import resolve_model
+
+    return RunConfig(data=rf.data, estimator=rf.estimator, model=resolve_model(rf.imu.model),
+                     bias=rf.imu.bias,
                      noise=rf.imu.noise, vision=rf.vision.source, outage=rf.protocols.outage,
                      distortion=rf.protocols.distortion, seed=rf.vision.seed, init=rf.init.mode,
                      duration_s=rf.duration_s, options=rf.options, start_ns=rf.init.start_ns,

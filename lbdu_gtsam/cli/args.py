@@ -69,3 +69,15 @@ def nonneg_int(text: str) -> int:
 def add_overwrite(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="empty a non-empty --out first (default: refuse it, exit 2)")
+
+
+def model_dir(text: str):
+    """``--model``: a model directory, or the name of a shipped model (``euroc``, ``tumvi``;
+    :func:`lbdu_gtsam.pretrained.resolve_model`)."""
+    from lbdu_gtsam.errors import DataError
+    from lbdu_gtsam.pretrained import resolve_model
+
+    try:
+        return resolve_model(text)
+    except DataError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from lbdu_gtsam.cli.args import positive_float, positive_int
+from lbdu_gtsam.cli.args import model_dir, positive_float, positive_int
 
 # name -> "module:function"; each function takes the parsed args and prints its table.
 BENCHES: dict[str, str] = {
@@ -20,7 +20,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="run a benchmark and print measured ratios")
     p.add_argument("name", choices=sorted(BENCHES), help="which benchmark")
     p.add_argument("--data", help="dataset root or sequence folder (default: LBDU_DATA)")
-    p.add_argument("--model", help="model directory from `lbdu train`")
+    p.add_argument("--model", type=model_dir,
+                   help="model directory from `lbdu train` or a shipped model (euroc, tumvi)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--preset", default="cpu-quick", help="train: the training preset")
     p.add_argument("--steps", type=int, default=4, help="train: Adam steps per measured row")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_float, probability
+from lbdu_gtsam.cli.args import add_overwrite, model_dir, nonneg_int, positive_float, probability
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -14,7 +14,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", nargs="+", required=True, help="ASL sequence folder(s) to diagnose")
     p.add_argument("--train", nargs="*", default=None,
                    help="sequences to fit the fix on (default: first half of each --data)")
-    p.add_argument("--model", help="model directory from `lbdu train` (default: raw model)")
+    p.add_argument("--model", type=model_dir, help="model directory from `lbdu train` "
+                   "or a shipped model (euroc, tumvi); default: the raw model")
     p.add_argument("--mode", choices=["raw", "linear", "learned"],
                    help="residuals under the raw measurements, the model's Linear calibration "
                    "or its learned bias and noise (default: learned with --model, else raw)")

@@ -5,11 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 
+from lbdu_gtsam.cli.args import model_dir
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("integrate", help="open-loop gyro (and strapdown) integration vs ground truth")
     p.add_argument("--data", required=True, help="sequence folder")
-    p.add_argument("--model", help="model directory (needed by linear and learned)")
+    p.add_argument("--model", type=model_dir,
+                   help="model directory or a shipped model (euroc, tumvi); needed by linear "
+                   "and learned")
     p.add_argument("--mode", default="learned", choices=["raw", "raw-static", "linear", "learned"])
     p.add_argument("--full", action="store_true", help="also strapdown velocity and position")
     p.add_argument("--max-imu-gap", type=float, metavar="S",

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_float, positive_int
+from lbdu_gtsam.cli.args import add_overwrite, model_dir, nonneg_int, positive_float, positive_int
 
 # Each flag's place in the config file (lbdu_gtsam.config.RunFile); a flag given wins.
 FLAG_KEYS = {"data": "data", "estimator": "estimator", "model": "imu.model", "bias": "imu.bias",
@@ -47,8 +47,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="print the full default config (YAML) and exit")
     p.add_argument("--estimator", choices=sorted(ESTIMATORS), help="default msckf")
     p.add_argument("--data", type=Path, help="ASL sequence folder (or data: in --config)")
-    p.add_argument("--model", type=Path, help="model directory from `lbdu train` "
-                   "(needed unless --bias raw --noise fixed)")
+    p.add_argument("--model", type=model_dir, help="model directory from `lbdu train` "
+                   "or a shipped model (euroc, tumvi); needed unless --bias raw --noise fixed")
     p.add_argument("--bias", choices=BiasMode.values(),
                    help="random-walk bias or the learned bias ODE (default raw)")
     p.add_argument("--noise", choices=NoiseMode.values(),

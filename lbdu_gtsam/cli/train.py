@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_int
+from lbdu_gtsam.cli.args import add_overwrite, model_dir, nonneg_int, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "new or empty unless --resume or --overwrite")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     add_overwrite(p)
-    p.add_argument("--init", default=None, metavar="MODEL_DIR",
+    p.add_argument("--init", default=None, metavar="MODEL_DIR", type=model_dir,
                    help="start from this model directory's bias ODE and Linear weights "
                         "(same split and preset), e.g. with --stages noise")
     p.add_argument("--ode-input", default="linear", choices=OdeInput.values(),
@@ -56,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.errors import DataError
     from lbdu_gtsam.io.asl import load_sequence
     from lbdu_gtsam.model_dir import domain_meta
+    from lbdu_gtsam.pretrained import provenance
     from lbdu_gtsam.io.out_dir import check_out_dir, prepare_out_dir
     from lbdu_gtsam.training.data import prepare
     from lbdu_gtsam.training.trainer import PRESETS, STAGES, TUNED, train
@@ -74,10 +75,13 @@ def run(args: argparse.Namespace) -> int:
     else:
         inputs = (Path(args.data),) + ((Path(args.init),) if args.init else ())
         prepare_out_dir(args.out, overwrite=args.overwrite, inputs=inputs)
-    seqs = [load_sequence(p) for p in find_split(Path(args.data), args.dataset, "train")]
+    seq_dirs = find_split(Path(args.data), args.dataset, "train")
+    seqs = [load_sequence(p) for p in seq_dirs]
+    meta = {"data": str(args.data), **domain_meta(seqs),
+            "provenance": provenance(seq_dirs, args.preset, args.seed)}
     train([prepare(s) for s in seqs], args.out, stages=stages, preset=PRESETS[args.preset],
           noise=seqs[0].noise, dataset=args.dataset, seed=args.seed, resume=args.resume,
-          meta={"data": str(args.data), **domain_meta(seqs)}, init=args.init,
+          meta=meta, init=args.init,
           ode_input=args.ode_input)
     print(f"model directory: {args.out}")
     return 0

@@ -145,7 +145,8 @@ def time_user_run(seq_dir: Path, duration_s: float | None) -> UserRun:
 
 def _bench_child(seq_dir: Path, args: argparse.Namespace) -> dict:
     cmd = [sys.executable, "-m", "lbdu_gtsam.msckf.bench", str(seq_dir),
-           json.dumps({"model": args.model, "duration_s": args.duration})]
+           json.dumps({"model": str(args.model) if args.model else None,
+                       "duration_s": args.duration})]
     out = subprocess.run(cmd, env=dict(os.environ), capture_output=True, text=True)
     if out.returncode != 0:
         raise RuntimeError(f"bench child failed ({out.returncode}): {out.stderr.strip()}")
