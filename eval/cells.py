@@ -247,3 +247,28 @@ def run_openloop_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
             "vel_mean_mps")
     return {**{k: res.get(k) for k in keys}, "dataset": seq.dataset,
             "duration_s": float(res["t_s"][-1])}
+
+
+def run_motion_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
+    """A motion-dependence cell (:mod:`lbdu_gtsam.eval.motion`): the learned model of the
+    sequence's dataset along the sequence; rank correlations of its bias rate and
+    log-densities with the motion features, and the learned bias change at 1 s windows
+    (``series.npz``: ``t_s``, ``db``) for the pairwise comparison between sequences."""
+    from lbdu_gtsam.eval import motion
+    from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.model_dir import load_model
+
+    info = ctx["sequences"][cell.sequence]
+    seq = load_sequence(info["path"])
+    models = ctx.get("models", {})
+    path = models.get(seq.dataset, models.get("*"))
+    if path is None:
+        raise DataError("--model", f"the motion experiment needs a model for {seq.dataset}")
+    out = motion.learned_outputs(load_model(path), seq)
+    t = seq.imu.t_ns
+    stats = motion.rank_correlations(out.outputs(), motion.motion_features(seq), t)
+    db = motion.window_means(out.b - out.b[0], t)
+    _save_series(cell_dir, {"t_s": motion.WINDOW_S * np.arange(len(db)), "db": db})
+    return {**stats, "dataset": seq.dataset, "duration_s": float(seconds(t, int(t[0]))[-1]),
+            "bias_rate_gyro_mean": float(np.linalg.norm(out.db_dt[:, :3], axis=1).mean()),
+            "bias_rate_accel_mean": float(np.linalg.norm(out.db_dt[:, 3:], axis=1).mean())}

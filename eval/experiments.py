@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval import report
-from lbdu_gtsam.eval.cells import run_cell, run_openloop_cell
+from lbdu_gtsam.eval.cells import run_cell, run_motion_cell, run_openloop_cell
 from lbdu_gtsam.eval.executor import CellFn, SweepResult, run_cells
 from lbdu_gtsam.eval.grid import Cell, dumps, expand
 from lbdu_gtsam.eval.labels import (LEARNED_LEARNED, LEARNED_TUNED, RAW_FIXED, RAW_TUNED,
@@ -116,6 +116,12 @@ for _exp in (
                tables=report.tables_open_loop, figures=report.figures_open_loop,
                cell=run_openloop_cell, estimators=("integrate",), runs_estimators=False,
                deterministic=True),
+    Experiment("motion", "does the learned model follow the motion: rank correlations of "
+               "the bias ODE's rate and of the learned log-densities with |w|, |a-g|, jerk "
+               "and vibration, and the learned bias change compared between sequences",
+               EUROC_TEST + TUMVI_TEST, (("learned", "learned"),), tables=report.tables_motion,
+               figures=report.figures_none, cell=run_motion_cell, estimators=("model",),
+               runs_estimators=False, deterministic=True),
 ):
     register(_exp)
 

@@ -435,3 +435,71 @@ def figures_open_loop(rows: Rows) -> list[Path]:
             paths += figures.error_over_time(panels, rows.fig_dir / f"openloop_{short_name(seq)}",
                                              title=f"{short_name(seq)}: open-loop integration")
     return paths
+
+
+# --- motion dependence (lbdu_gtsam.eval.motion) -------------------------------------------
+
+_MOTION_COLUMNS = {
+    "bias": [("bias_rate_gyro", f) for f in ("omega_radps", "lin_acc_mps2", "jerk_mps3")]
+    + [("bias_rate_accel", f) for f in ("omega_radps", "lin_acc_mps2", "jerk_mps3")],
+    "noise": [("log_psd_gyro", f) for f in ("omega_radps", "lin_acc_mps2", "vibration_mps2")]
+    + [("log_psd_accel", f) for f in ("omega_radps", "lin_acc_mps2", "vibration_mps2")],
+}
+# Norms as ‖·‖: a '|' would split a markdown table cell.
+_LABEL = {"bias_rate_gyro": "‖db_g/dt‖", "bias_rate_accel": "‖db_a/dt‖",
+          "log_psd_gyro": "log q_g", "log_psd_accel": "log q_a", "omega_radps": "‖w‖",
+          "lin_acc_mps2": "‖a-g‖", "jerk_mps3": "jerk", "vibration_mps2": "vibration"}
+
+
+def _fmt(v: float | None, digits: int = 2) -> str:
+    return "–" if v is None or not np.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _motion_table(rows: Rows, seqs: list[str], kind: str) -> str:
+    cols = _MOTION_COLUMNS[kind]
+    extra = ["spread_log_psd_gyro", "spread_log_psd_accel"] if kind == "noise" else []
+    head = ["sequence"] + [f"{_LABEL[o]} ~ {_LABEL[f]}" for o, f in cols] + \
+        [f"spread {_LABEL[k[len('spread_'):]]}" for k in extra]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in seqs:
+        got = rows.where(sequence=s)
+        m = got[0][1] if got else {}
+        vals = [m.get(f"rho_{o}_{f}") for o, f in cols] + [m.get(k) for k in extra]
+        lines.append("| " + " | ".join([short_name(s)] + [_fmt(v) for v in vals]) + " |")
+    return "\n".join(lines)
+
+
+def _pairwise_table(rows: Rows, seqs: list[str]) -> str:
+    from lbdu_gtsam.eval.motion import pairwise_bias_change
+
+    db = {}
+    for s in seqs:
+        got = rows.where(sequence=s)
+        series = rows.series(got[0][0]) if got else None
+        if series is not None:
+            ok = np.isfinite(series["db"]).all(1)
+            db[s] = (series["t_s"][ok], series["db"][ok])
+    gyro, accel = (pairwise_bias_change(db, slice(0, 3)), pairwise_bias_change(db, slice(3, 6)))
+    lines = ["| pair | gyro | accel |", "|---|---|---|"]
+    for (a, b), v in gyro.items():
+        lines.append(f"| {short_name(a)} / {short_name(b)} | {_fmt(v)} | {_fmt(accel[(a, b)])} |")
+    return "\n".join(lines)
+
+
+def tables_motion(rows: Rows) -> list[str]:
+    out = []
+    for ds, seqs in _by_dataset(rows).items():
+        label = DATASET_LABELS.get(ds, ds)
+        out.append(f"### {label}: Spearman rank correlation of the bias ODE's rate with the "
+                   f"motion (1 s windows)\n\n" + _motion_table(rows, seqs, "bias"))
+        out.append(f"### {label}: Spearman rank correlation of the learned log-densities "
+                   "with the motion, and their spread (std of the 1 s means, natural log)\n\n"
+                   + _motion_table(rows, seqs, "noise"))
+        out.append(f"### {label}: learned bias change, pairwise: rms ‖db_i - db_j‖ / rms ‖db‖ "
+                   "over the common time (0: one common drift; about 1.4: independent)\n\n"
+                   + _pairwise_table(rows, seqs))
+    return out
+
+
+def figures_none(rows: Rows) -> list[Path]:
+    return []
