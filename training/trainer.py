@@ -96,6 +96,12 @@ PRESETS = {
                         lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-2,
                         noise_epochs=15, noise_hidden=16, chunk_windows=10, dtype="float64",
                         gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE),
+    # Ten times cpu-quick's optimizer steps in every stage (10x the epochs on the same
+    # windows and batches), nets twice as wide: what 2 cores train in well under 45 min.
+    "cpu-full": Preset(width=64, window=16, batch=200, lr=5e-3, epochs=80, lambda_g=1e-10,
+                       lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-2,
+                       noise_epochs=150, noise_hidden=32, chunk_windows=10, dtype="float64",
+                       gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE),
 }
 
 

@@ -18,7 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="comma-separated, in order (default: gyro,accel,noise); 'tuned' "
                         "adds the 12 tuned-constant densities of --noise tuned (a fit of "
                         "minutes, after the others or alone with --init)")
-    p.add_argument("--preset", default="cpu-quick", choices=["cpu-quick", "paper"])
+    p.add_argument("--preset", default="cpu-quick", choices=["cpu-quick", "cpu-full", "paper"],
+                   help="cpu-quick (minutes), cpu-full (10x its steps, width 64) or paper "
+                   "(1600 epochs at width 512, a GPU's work)")
     p.add_argument("--out", required=True, help="run directory (model directory + checkpoint); "
                    "new or empty unless --resume or --overwrite")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
