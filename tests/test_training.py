@@ -202,6 +202,101 @@ def test_fit_linear_recovers_planted_calibration():
     np.testing.assert_allclose(lin.c_a.detach().numpy(), c_a, atol=1e-6)
 
 
+SEG_S, SEG_N = 2.0, 400  # test bias segments: 2 s of 200 Hz samples
+
+
+def _planted_bias_steps(A_g, c_g, A_a, c_a):
+    """Three 2 s segments whose mean rate and specific force change from one to the next;
+    the IMU reads ``A^-1 (x - c_s)``, ``c_s`` (3, 3) the offset of segment s. GT from the
+    true values, as in the test above."""
+    n, dt = 3 * SEG_N + 1, 0.005
+    tk = np.arange(n) * dt
+    s = np.minimum(np.arange(n) // SEG_N, 2)
+    w = (np.array([[0.4, -0.3, 0.8], [-0.5, 0.6, -0.7], [0.2, 0.5, 0.9]])[s]
+         + 0.3 * np.c_[np.sin(1.3 * tk), np.cos(2.7 * tk + 1), np.sin(2.1 * tk + 2)])
+    a = (np.array([[1.0, -0.5, 9.0], [-1.5, 1.0, 9.5], [0.5, 1.5, 8.5]])[s]
+         + np.c_[np.sin(2.9 * tk), np.cos(3.7 * tk), 0.5 * np.sin(2.5 * tk)])
+    R, v, p = predict(torch.eye(3, dtype=T), torch.zeros(3, dtype=T), torch.zeros(3, dtype=T),
+                      preintegrate(torch.as_tensor(w[:-1]), torch.as_tensor(a[:-1]),
+                                   torch.full((n - 1,), dt, dtype=T)))
+    u = np.c_[np.einsum("ij,kj->ki", np.linalg.inv(A_g), w - c_g[s]),
+              np.einsum("ij,kj->ki", np.linalg.inv(A_a), a - c_a[s])]
+    t_ns = (np.arange(n) * 5_000_000).astype(np.int64)
+    q = TrainSeq("steps", t_ns, u, np.zeros((n, 12)), np.full(n - 1, dt), R.numpy(), v.numpy(),
+                 p.numpy(), "sim", True)
+    return q, w, a
+
+
+def _plain_fit(x_true, x_meas):
+    """The fit without the nuisance: ``x = A x~ + c`` by least squares on every sample."""
+    beta = np.linalg.lstsq(np.c_[x_meas, np.ones(len(x_meas))], x_true, rcond=None)[0]
+    return beta[:3].T
+
+
+def _best_constant(model, stage, ch, n, c):
+    """Whether ``c`` minimizes the stage's masked squared residuals over one constant
+    offset with ``A`` held: the sum rises for a step of 1e-4 along each axis."""
+    lin = model.linear
+
+    def cost(cc):
+        w = ch.u[..., :3] @ lin.A_g.T + (cc if stage == "gyro" else lin.c_g)
+        a = ch.u[..., 3:] @ lin.A_a.T + (cc if stage == "accel" else lin.c_a)
+        e_R, e_v, e_p, _ = losses.window_residuals(w, a, ch.dt, ch.R, ch.v, ch.p, n)
+        e = e_R if stage == "gyro" else torch.cat([e_v, e_p], -1)
+        return float((e.pow(2).sum((1, 2)) * ch.valid).sum())
+
+    c = torch.as_tensor(c, dtype=T)
+    with torch.no_grad():
+        return all(cost(c + d * e) > cost(c) for e in torch.eye(3, dtype=T) for d in (1e-4, -1e-4))
+
+
+def test_fit_linear_with_segment_bias_recovers_the_gyro_calibration_a_plain_fit_misses():
+    """Planted gyro scale (+0.4 / -0.5 / +1.0 %) and misalignment (2-5 mrad), and a gyro
+    bias that steps by 2-7e-2 rad/s from segment to segment while the mean rate changes:
+    least squares with one constant offset takes the steps as scale and misalignment
+    (errors of 3e-2), the fit with one offset per segment returns ``A_g`` and each
+    segment's offset; ``c_g`` is the best single constant with that ``A_g``."""
+    A_g = np.array([[1.004, -0.003, 0.002], [0.003, 0.995, -0.005], [-0.002, 0.005, 1.01]])
+    c_g = np.array([[0.01, -0.02, 0.03], [-0.02, 0.01, -0.03], [0.015, 0.02, 0.04]])
+    q, w, _ = _planted_bias_steps(A_g, c_g, np.eye(3), np.zeros((3, 3)))
+    assert np.abs(_plain_fit(w[:-1], q.u[:-1, :3]) - A_g).max() > 2e-2
+    model = ImuModel(ModelConfig())
+    ch = make_chunks([q], 100, 100, T)
+    fit = fit_linear(model, "gyro", ch, 100, segment_s=SEG_S)
+    np.testing.assert_allclose(model.linear.A_g.detach().numpy(), A_g, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fit.segments, [[0, 0], [0, 1], [0, 2]])
+    np.testing.assert_allclose(fit.segment_c, c_g, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fit.c, model.linear.c_g.detach().numpy(), rtol=0, atol=0)
+    assert _best_constant(model, "gyro", ch, 100, fit.c)
+
+
+def test_fit_linear_with_segment_bias_recovers_the_accel_calibration_a_plain_fit_misses():
+    """The same for the accel part (scale 1-2 %, misalignment 3-6 mrad, offsets stepping by
+    0.1-0.3 m/s^2), with a GT gap over the middle segment: it has no valid window, so no
+    offset, and ``c_a`` is the window-weighted mean of the other two."""
+    A_a = np.array([[1.01, 0.004, -0.003], [-0.004, 0.99, 0.006], [0.003, -0.006, 1.02]])
+    c_a = np.array([[0.1, -0.2, 0.05], [-0.1, 0.1, -0.15], [0.2, 0.05, 0.1]])
+    c_g = np.tile([0.01, -0.02, 0.03], (3, 1))  # constant: the accel stage holds c_g
+    q, _, a = _planted_bias_steps(np.eye(3), c_g, A_a, c_a)
+    assert np.abs(_plain_fit(a[:-1], q.u[:-1, 3:]) - A_a).max() > 5e-2
+    gap = slice(SEG_N + 5, 2 * SEG_N - 5)
+    q.R_WB[gap], q.v_WB[gap], q.p_WB[gap] = np.nan, np.nan, np.nan
+    model = ImuModel(ModelConfig())
+    with torch.no_grad():
+        model.linear.c_g.copy_(torch.as_tensor(c_g[0]))
+    ch = make_chunks([q], 160, 16, T)
+    fit = fit_linear(model, "accel", ch, 16, segment_s=SEG_S)
+    np.testing.assert_allclose(model.linear.A_a.detach().numpy(), A_a, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(fit.segments, [[0, 0], [0, 2]])
+    np.testing.assert_allclose(fit.segment_c, c_a[[0, 2]], rtol=0, atol=1e-9)
+    assert _best_constant(model, "accel", ch, 16, fit.c)
+    # Little rotation within 80 ms: each window's offset block is ~(its rows) I, so the
+    # best constant is close to the mean over windows.
+    seg = np.floor(ch.win_t0_s[ch.valid.numpy() > 0] / SEG_S).astype(int)
+    n0, n2 = (seg == 0).sum(), (seg == 2).sum()
+    np.testing.assert_allclose(fit.c, (n0 * c_a[0] + n2 * c_a[2]) / (n0 + n2), rtol=0, atol=3e-3)
+
+
 def test_linear_input_is_what_every_learned_path_subtracts_the_bias_from(tiny, tmp_path):
     """ode_input='linear': with a zero ODE the learned correction is the Linear
     calibration minus b0 of the *calibrated* gyro at rest, in training's rollout, in

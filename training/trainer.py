@@ -20,8 +20,10 @@ away, and their loss then pushes it back.
 The Linear baseline is not trained by Adam (its steps on ``A`` were driven by
 the ground truth's noise): at the start of each of stages 1-2 it is fitted by
 Gauss-Newton least squares (:func:`fit_linear`) on that stage's windows and
-residuals, which depends on the data only; with ``ode_input='linear'`` the
-stage's ODE is then trained on the calibrated measurements.
+residuals, which depends on the data only, jointly with one bias offset per
+``Preset.linear_segment_s`` = 20 s segment (the diagnosis's nuisance), so the bias
+change over a sequence is not fitted as scale or misalignment; with
+``ode_input='linear'`` the stage's ODE is then trained on the calibrated measurements.
 
 Stage 3 fits the uncertainty net with the decoupled NLL and a learned
 ground-truth noise floor (deviations from the paper, :mod:`lbdu_gtsam.training.losses`).
@@ -47,7 +49,7 @@ from lbdu_gtsam.imu_model import ode_measurements
 from lbdu_gtsam.model_dir import save_model
 from lbdu_gtsam.choices import RolloutScheme
 from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels
-from lbdu_gtsam.types import ImuNoise
+from lbdu_gtsam.types import ImuNoise, seconds
 from lbdu_gtsam.training import horizons, losses
 from lbdu_gtsam.training.data import TrainSeq, initial_bias, input_stats
 
@@ -75,6 +77,7 @@ class Preset:
     gyro_window: int      # N, stage 1 (samples)
     gyro_batch: int       # windows per step, stage 1
     rate_scale: tuple[float, float]  # ModelConfig.rate_scale: rad/s^2, m/s^3 per unit MLP output
+    linear_segment_s: float = 20.0   # bias nuisance segment of :func:`fit_linear` (s)
 
 
 RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
@@ -134,10 +137,11 @@ class Chunks:
     v: torch.Tensor      # (C, L+1, 3)
     p: torch.Tensor
     valid: torch.Tensor  # (C * L/N,) windows fully covered by GT
+    win_t0_s: np.ndarray  # (C * L/N,) window starts, s since the sequence's first sample
 
 
 def make_chunks(seqs: list[TrainSeq], L: int, n: int, dtype: torch.dtype) -> Chunks:
-    parts = {k: [] for k in ("seq", "k0", "u", "s", "dt", "R", "v", "p", "valid")}
+    parts = {k: [] for k in ("seq", "k0", "u", "s", "dt", "R", "v", "p", "valid", "win_t0_s")}
     for j, q in enumerate(seqs):
         for k0 in range(0, len(q.u) - L, L):
             sl, st = slice(k0, k0 + L), slice(k0, k0 + L + 1)
@@ -153,12 +157,14 @@ def make_chunks(seqs: list[TrainSeq], L: int, n: int, dtype: torch.dtype) -> Chu
             parts["v"].append(np.where(ok[:, None], q.v_WB[st], 0.0))
             parts["p"].append(np.where(ok[:, None], q.p_WB[st], 0.0))
             parts["valid"].append(win_ok)
+            parts["win_t0_s"].append(seconds(q.t_ns[k0:k0 + L:n], int(q.t_ns[0])))
 
     def t(x):
         return torch.as_tensor(np.asarray(x), dtype=dtype)
     return Chunks(np.asarray(parts["seq"]), np.asarray(parts["k0"]), t(parts["u"]), t(parts["s"]),
                   t(parts["dt"]), t(parts["R"]), t(parts["v"]), t(parts["p"]),
-                  t(np.concatenate(parts["valid"]) if parts["valid"] else []))
+                  t(np.concatenate(parts["valid"]) if parts["valid"] else []),
+                  np.concatenate(parts["win_t0_s"]) if parts["win_t0_s"] else np.zeros(0))
 
 
 # The whole-sequence re-roll gives the chunks' start biases; float32 networks there
@@ -296,44 +302,124 @@ def _noise_loss(model: ImuModel, ch: Chunks, idx: torch.Tensor, corrected: torch
     return losses.masked_mean(losses.decoupled_nll_loss(e_R, e_v, e_p, var), valid)
 
 
+@dataclass(frozen=True)
+class LinearFit:
+    """One :func:`fit_linear`: ``A`` (3, 3) and ``c`` (3,) as written to the model, and
+    the offset ``segment_c`` (S, 3) of each bias segment, keyed by ``segments`` (S, 2):
+    (sequence index in the chunks, segment number ``floor(t / segment_s)``)."""
+
+    A: np.ndarray
+    c: np.ndarray
+    segment_c: np.ndarray
+    segments: np.ndarray
+
+
+def bias_segments(ch: Chunks, segment_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Segment index of every window of ``ch`` (windows of one sequence starting in
+    ``[k segment_s, (k+1) segment_s)`` share one) and the (sequence, k) keys of the
+    segments that hold a valid window; an invalid window gets 0 (its rows are masked)."""
+    W = len(ch.win_t0_s) // max(len(ch.seq), 1)
+    key = np.c_[np.repeat(ch.seq, W), np.floor(ch.win_t0_s / segment_s)].astype(np.int64)
+    valid = ch.valid.numpy() > 0
+    keys, inverse = np.unique(key[valid], axis=0, return_inverse=True)
+    seg = np.zeros(len(key), dtype=np.int64)
+    seg[valid] = inverse.reshape(-1)
+    return seg, keys
+
+
 def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
-               group: int = 16) -> None:
+               group: int = 16, segment_s: float = Preset.linear_segment_s) -> LinearFit:
     """Gauss-Newton least squares of the Linear ``A, c`` of ``stage`` ('gyro': rotation
     residuals, 'accel': velocity/position residuals with the fitted gyro) on every
-    valid window of ``ch``; updates ``model.linear`` in place.
+    valid window of ``ch``, jointly with a bias nuisance; updates ``model.linear`` in place.
 
-    The accel residuals are linear in ``A_a, c_a``, so one step is exact there.
+    The nuisance is the diagnosis's (:mod:`lbdu_gtsam.diagnose.trace`): one constant
+    offset per segment of ``segment_s`` seconds of each sequence (``inf``: one per
+    sequence), so a bias that changes over a sequence is not taken as scale or
+    misalignment, as one constant ``c`` for all windows took it. ``c`` and the segment
+    offsets are not separately identifiable: ``c`` is the one constant that fits the
+    windows best with the fitted ``A`` (:func:`_pooled_offset`). The b0 rule then
+    applies unchanged: where it gives no bias (accel, TUM-VI gyro) ``c`` carries the
+    mean offset, as before; where it is the mean calibrated gyro at rest (EuRoC) ``c``
+    cancels at the start. The accel stage integrates the gyro with the constant
+    ``c_g``: over its windows (80 ms) a gyro bias error of 1e-3 rad/s tilts gravity by
+    4e-5 rad on average, 4e-4 m/s^2, below the accel offsets it fits.
+
+    The accel residuals are linear in ``A_a`` and the offsets, so one step is exact there.
     """
     lin = model.linear
     A, c = (lin.A_g, lin.c_g) if stage == "gyro" else (lin.A_a, lin.c_a)
     W = ch.u.shape[1] // n
     valid = ch.valid.view(-1, W)
+    seg, keys = bias_segments(ch, segment_s)
 
-    def residuals(theta, idx):
+    def residuals(a_flat, c_win, idx):
+        """Masked residual rows of chunks ``idx``, window-major; ``c_win`` (B*W, 3)."""
         u = ch.u[idx]
         w = u[..., :3] @ lin.A_g.T + lin.c_g
         a = u[..., 3:] @ lin.A_a.T + lin.c_a
         corr = u[..., :3] if stage == "gyro" else u[..., 3:]
-        fit = corr @ theta[:9].view(3, 3).T + theta[9:]
+        offset = c_win.view(len(idx), W, 1, 3).expand(-1, -1, n, -1).reshape(corr.shape)
+        fit = corr @ a_flat.view(3, 3).T + offset
         w, a = (fit, a) if stage == "gyro" else (w, fit)
         e_R, e_v, e_p, _ = losses.window_residuals(w, a, ch.dt[idx], ch.R[idx], ch.v[idx],
                                                    ch.p[idx], n)
         e = e_R if stage == "gyro" else torch.cat([e_v, e_p], -1)
-        r = (e * valid[idx].reshape(-1)[:, None, None]).reshape(-1)
-        return r, r  # (output, aux): jacfwd hands back the residuals with J
+        return (e * valid[idx].reshape(-1)[:, None, None]).reshape(-1)
 
     with torch.no_grad():
-        theta = torch.cat([A.reshape(-1), c]).clone()
+        a_flat = A.reshape(-1).clone()
+        C = c.detach().clone().expand(len(keys), 3).clone()
         for _ in range(1 if stage == "accel" else iters):
-            H = torch.zeros(12, 12, dtype=theta.dtype)
-            g = torch.zeros(12, dtype=theta.dtype)
-            for idx in torch.arange(len(ch.seq)).split(group):
-                J, r = torch.func.jacfwd(residuals, has_aux=True)(theta, idx)
-                H += J.T @ J
-                g += J.T @ r
-            theta = theta - torch.linalg.solve(H, g)
-        A.copy_(theta[:9].view(3, 3))
-        c.copy_(theta[9:])
+            H, g, H_seg = _normal_equations(residuals, a_flat, C, seg, len(ch.seq), W, group)
+            step = torch.linalg.solve(H, g)
+            a_flat, C = a_flat - step[:9], C - step[9:].view(-1, 3)
+        A.copy_(a_flat.view(3, 3))
+        c.copy_(_pooled_offset(C, H_seg))
+    return LinearFit(A.detach().numpy().copy(), c.detach().numpy().copy(), C.numpy(), keys)
+
+
+def _normal_equations(residuals, a_flat: torch.Tensor, C: torch.Tensor, seg: np.ndarray,
+                      n_chunks: int, W: int, group: int
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gauss-Newton ``H`` (9+3S, 9+3S), ``g`` of ``[A, offsets of S segments]`` and the
+    segments' offset blocks ``H_seg`` (S, 3, 3). A window's rows depend on its own
+    segment's offset only, so one Jacobian in ``[A, c]`` (12 columns) per row holds them."""
+    S, T = len(C), C.dtype
+    H_AA, g_A = torch.zeros(9, 9, dtype=T), torch.zeros(9, dtype=T)
+    H_AC, H_seg, g_C = (torch.zeros(S, 9, 3, dtype=T), torch.zeros(S, 3, 3, dtype=T),
+                        torch.zeros(S, 3, dtype=T))
+    seg_t = torch.as_tensor(seg)
+    for idx in torch.arange(n_chunks).split(group):
+        win = (idx[:, None] * W + torch.arange(W)).reshape(-1)
+        s = seg_t[win]
+        c_win = C[s]
+
+        def rows(theta):
+            r = residuals(theta[:9], c_win + theta[9:], idx)
+            return r, r  # (output, aux): jacfwd hands back the residuals with J
+
+        J, r = torch.func.jacfwd(rows, has_aux=True)(torch.cat([a_flat, torch.zeros(3, dtype=T)]))
+        J, r = J.view(len(win), -1, 12), r.view(len(win), -1)
+        J_A, J_c = J[..., :9], J[..., 9:]
+        H_AA += torch.einsum("wri,wrj->ij", J_A, J_A)
+        g_A += torch.einsum("wri,wr->i", J_A, r)
+        H_AC.index_add_(0, s, torch.einsum("wri,wrj->wij", J_A, J_c))
+        H_seg.index_add_(0, s, torch.einsum("wri,wrj->wij", J_c, J_c))
+        g_C.index_add_(0, s, torch.einsum("wri,wr->wi", J_c, r))
+    H = torch.zeros(9 + 3 * S, 9 + 3 * S, dtype=T)
+    H[:9, :9] = H_AA
+    H[:9, 9:] = H_AC.permute(1, 0, 2).reshape(9, 3 * S)
+    H[9:, :9] = H[:9, 9:].T
+    H[9:, 9:] = torch.block_diag(*H_seg)
+    return H, torch.cat([g_A, g_C.reshape(-1)]), H_seg
+
+
+def _pooled_offset(C: torch.Tensor, H_seg: torch.Tensor) -> torch.Tensor:
+    """The constant ``c`` that, with ``A`` held, fits all windows best: at the joint
+    solution each segment's offset zeroes its own gradient, so the gradient in one
+    shared ``c`` is ``sum_s H_s (c - C_s)`` and ``c`` is the ``H_s``-weighted mean."""
+    return torch.linalg.solve(H_seg.sum(0), torch.einsum("sij,sj->i", H_seg, C))
 
 
 @dataclass
@@ -419,7 +505,7 @@ def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
     if stage != "noise" and state["epoch"] == 0:
         # Before the ODE: with ode_input 'linear' it is trained on the calibrated
         # measurements. (A resumed stage has the fit in its checkpoint.)
-        fit_linear(model, stage, ch, n)
+        fit_linear(model, stage, ch, n, segment_s=r.preset.linear_segment_s)
     traj = None
     for epoch in range(state["epoch"], epochs):
         if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:
