@@ -77,7 +77,9 @@ class Preset:
     gyro_window: int      # N, stage 1 (samples)
     gyro_batch: int       # windows per step, stage 1
     rate_scale: tuple[float, float]  # ModelConfig.rate_scale: rad/s^2, m/s^3 per unit MLP output
-    linear_segment_s: float = 20.0   # bias nuisance segment of :func:`fit_linear` (s)
+    # Bias nuisance segment of :func:`fit_linear` (s): the diagnosis's (its Options.segment_s),
+    # so what it takes as bias the fit takes as bias too; 4 of cpu-quick's 5 s gyro windows.
+    linear_segment_s: float = 20.0
 
 
 RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
