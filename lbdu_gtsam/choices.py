@@ -138,3 +138,11 @@ class RolloutScheme(Choice):
     batched fixed-point iteration (training's default) or sample by sample (the reference)."""
     PICARD = "picard"
     SEQUENTIAL = "sequential"
+
+
+class Integration(Choice):
+    """How consecutive IMU samples become the per-step inputs every integrator holds
+    constant (:mod:`lbdu_gtsam.integration`): the midpoint rule (VINS-Mono, OpenVINS;
+    the default) or the paper's zero-order hold (eq. 11)."""
+    MIDPOINT = "midpoint"
+    ZOH = "zoh"

@@ -39,7 +39,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from lbdu_gtsam.choices import OdeInput, RolloutScheme
+from lbdu_gtsam.choices import Integration, OdeInput, RolloutScheme
 from lbdu_gtsam.preintegration import partial_sums
 
 
@@ -64,10 +64,14 @@ class ModelConfig:
     noise_log_psd0: list[float] | None = None
     dtype: str = "float64"
     ode_input: OdeInput = OdeInput.RAW   # module doc; 'raw' reads old configs
+    # The integration scheme it was trained with (lbdu_gtsam.integration); a config
+    # from before the field was trained with the zero-order hold, so 'zoh' reads it.
+    integration: Integration = Integration.ZOH
 
     def __post_init__(self) -> None:
         # config.json holds the word: it becomes the Enum here (a bad one: DataError).
         self.ode_input = OdeInput.parse(self.ode_input, "model config", "ode_input")
+        self.integration = Integration.parse(self.integration, "model config", "integration")
         if self.noise_log_psd0 is None:
             from lbdu_gtsam.types import EUROC_NOISE, TUMVI_NOISE
 

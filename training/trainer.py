@@ -29,6 +29,12 @@ The floor is a training-only parameter: it lives in the checkpoint and in the
 model directory's ``meta.gt_noise_sigma``, never in the IMU model the estimators
 bind. The bias is frozen in stage 3, so its rollout is computed once there.
 
+Integration (:mod:`lbdu_gtsam.integration`, the model's ``cfg.integration``): a chunk
+holds ``L + 1`` samples (both ends of its ``L`` steps) so that the midpoint rule has
+the sample after each step; the bias is rolled over all of them and the corrected
+samples become the steps' inputs in :func:`step_inputs`. Under the zero-order hold
+the extra sample is read and dropped.
+
 Resume is exact: shuffles come from a generator seeded by (seed, stage, epoch),
 and the checkpoint after every epoch holds the model, the optimizer state and
 the stage/epoch counters.
@@ -45,7 +51,8 @@ import torch
 
 from lbdu_gtsam.imu_model import ode_measurements
 from lbdu_gtsam.model_dir import save_model
-from lbdu_gtsam.choices import RolloutScheme
+from lbdu_gtsam.choices import Integration, RolloutScheme
+from lbdu_gtsam.integration import interval_inputs, interval_psd
 from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels
 from lbdu_gtsam.types import ImuNoise
 from lbdu_gtsam.training import horizons, losses
@@ -123,31 +130,49 @@ REFERENCE_KERNELS = TrainKernels(RolloutScheme.SEQUENTIAL, net_dtype=None, scan=
 
 @dataclass
 class Chunks:
-    """Stacked chunks of all sequences: ``seq``, ``k0`` (C,) and per-chunk tensors."""
+    """Stacked chunks of all sequences: ``seq``, ``k0`` (C,) and per-chunk tensors:
+    samples ``k0..k0+L`` (both ends of the ``L`` steps, module doc), steps ``dt``."""
 
     seq: np.ndarray
     k0: np.ndarray
-    u: torch.Tensor      # (C, L, 6)
-    s: torch.Tensor      # (C, L, 12)
+    u: torch.Tensor      # (C, L+1, 6)
+    s: torch.Tensor      # (C, L+1, 12)
     dt: torch.Tensor     # (C, L)
     R: torch.Tensor      # (C, L+1, 3, 3)
     v: torch.Tensor      # (C, L+1, 3)
     p: torch.Tensor
     valid: torch.Tensor  # (C * L/N,) windows fully covered by GT
 
+    @property
+    def n_steps(self) -> int:
+        return self.dt.shape[1]
+
+
+def sample_dt(dt: torch.Tensor) -> torch.Tensor:
+    """(B, L) steps -> (B, L+1) per sample for a bias rollout over a chunk's ``L + 1``
+    samples: the last one starts no step (its Euler increment reaches no output)."""
+    return torch.cat([dt, torch.zeros_like(dt[:, :1])], 1)
+
+
+def step_inputs(corrected: torch.Tensor, dt: torch.Tensor, scheme: Integration
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gyro and accel step inputs (B, L, 3) of corrected samples (B, L+1, 6), steps ``dt``
+    (B, L), by ``scheme`` (:func:`lbdu_gtsam.integration.interval_inputs`)."""
+    return interval_inputs(corrected[..., :3], corrected[..., 3:], dt, scheme)
+
 
 def make_chunks(seqs: list[TrainSeq], L: int, n: int, dtype: torch.dtype) -> Chunks:
     parts = {k: [] for k in ("seq", "k0", "u", "s", "dt", "R", "v", "p", "valid")}
     for j, q in enumerate(seqs):
         for k0 in range(0, len(q.u) - L, L):
-            sl, st = slice(k0, k0 + L), slice(k0, k0 + L + 1)
+            sl, st = slice(k0, k0 + L), slice(k0, k0 + L + 1)  # steps, samples
             ok = (np.isfinite(q.R_WB[st]).all((1, 2)) & np.isfinite(q.v_WB[st]).all(1)
                   & np.isfinite(q.p_WB[st]).all(1))
             win_ok = np.array([ok[w * n:(w + 1) * n + 1].all() for w in range(L // n)])
             if not win_ok.any():
                 continue
             parts["seq"].append(j), parts["k0"].append(k0)
-            parts["u"].append(q.u[sl]), parts["s"].append(q.s[sl]), parts["dt"].append(q.dt[sl])
+            parts["u"].append(q.u[st]), parts["s"].append(q.s[st]), parts["dt"].append(q.dt[sl])
             # NaN rows of skipped windows become identity/zero: finite math, masked loss.
             parts["R"].append(np.where(ok[:, None, None], q.R_WB[st], np.eye(3)))
             parts["v"].append(np.where(ok[:, None], q.v_WB[st], 0.0))
@@ -195,12 +220,14 @@ def rolled_bias(model: ImuModel, seqs: list[TrainSeq], halves: tuple[BiasHalf, .
 
 
 def new_model(seqs: list[TrainSeq], preset: Preset, noise: ImuNoise, dataset: str,
-              ode_input: str = "linear") -> ImuModel:
+              ode_input: str = "linear",
+              integration: Integration = Integration.MIDPOINT) -> ImuModel:
     mean, std = input_stats(seqs)
     lp = np.log(np.r_[np.full(3, noise.gyro_noise ** 2), np.full(3, noise.accel_noise ** 2)])
     cfg = ModelConfig(dataset=dataset, width=preset.width, in_mean=mean, in_std=std,
                       rate_scale=preset.rate_scale, noise_window=16, noise_hidden=preset.noise_hidden,
-                      noise_log_psd0=lp.tolist(), dtype=preset.dtype, ode_input=ode_input)
+                      noise_log_psd0=lp.tolist(), dtype=preset.dtype, ode_input=ode_input,
+                      integration=integration)
     return ImuModel(cfg)
 
 
@@ -238,7 +265,7 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
     n = stage_shape(stage, preset)[0]
     u, dt = ch.u[idx], ch.dt[idx]
     m = model.ode_measurements(u).detach()  # what the bias is subtracted from
-    W = u.shape[1] // n
+    W = ch.n_steps // n
     valid = ch.valid.view(-1, W)[idx].reshape(-1)
     if b_frozen is None:
         b_frozen = frozen_bias(model, stage, ch.s[idx], dt, b_start, kernels.rollout)
@@ -248,24 +275,27 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
     half = BiasHalf.GYRO if stage == "gyro" else BiasHalf.ACCEL
     cols = slice(3 * half, 3 * half + 3)
     trained, rates = model.bias.rollout_half(half, b_start[:, cols], model.bias.normalize(ch.s[idx]),
-                                             dt, kernels.rollout)
+                                             sample_dt(dt), kernels.rollout)
     b = torch.cat([trained, b_frozen[..., 3:]] if half is BiasHalf.GYRO
                   else [b_frozen[..., :3], trained], -1)
-    e_R, e_v, e_p, _ = losses.window_residuals(m[..., :3] - b[..., :3], m[..., 3:] - b[..., 3:],
-                                               dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
+    w, a = step_inputs(m - b, dt, model.cfg.integration)
+    e_R, e_v, e_p, _ = losses.window_residuals(w, a, dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
                                                scan=kernels.scan)
     per_window = (losses.rotation_loss(e_R) if stage == "gyro"
                   else losses.velocity_position_loss(e_v, e_p))
     lam = preset.lambda_g if stage == "gyro" else preset.lambda_a
-    return {"ode": losses.masked_mean(per_window, valid) + lam * losses.curvature(rates)}
+    curv = losses.curvature(rates[:, :-1])  # the rates of the L steps
+    return {"ode": losses.masked_mean(per_window, valid) + lam * curv}
 
 
 def frozen_bias(model: ImuModel, stage: str, s: torch.Tensor, dt: torch.Tensor,
                 b_start: torch.Tensor, kernels: RolloutKernels = RolloutKernels()) -> torch.Tensor:
-    """Bias (B, L, 6) of chunks with inputs ``s`` (B, L, 12) from ``b_start`` (B, 6) for
+    """Bias (B, L+1, 6) of chunks with inputs ``s`` (B, L+1, 12), steps ``dt`` (B, L),
+    from ``b_start`` (B, 6) for
     the halves that ``stage`` does not train, without gradient (``kernels``): stage 1
     holds the accel bias at its start value (its rotation loss does not read it), stage
     2 rolls the frozen gyro half, stage 3 both. The trained half's columns are unused."""
+    dt = sample_dt(dt)
     with torch.no_grad():
         if stage == "noise":
             return model.bias.rollout(b_start, s, dt, kernels)[0]
@@ -280,19 +310,22 @@ def frozen_bias(model: ImuModel, stage: str, s: torch.Tensor, dt: torch.Tensor,
 def _noise_loss(model: ImuModel, ch: Chunks, idx: torch.Tensor, corrected: torch.Tensor,
                 seqs_u: list[torch.Tensor], gt_log_var: torch.Tensor | None,
                 valid: torch.Tensor, n: int, kernels: TrainKernels) -> torch.Tensor:
-    """Stage 3's decoupled NLL of the bias-corrected measurements (B, L, 6)."""
+    """Stage 3's decoupled NLL of the bias-corrected measurements (B, L+1, 6)."""
     if gt_log_var is None:
         gt_log_var = torch.tensor(GT_LOG_VAR0, dtype=corrected.dtype)
+    scheme = model.cfg.integration
     L = corrected.shape[1]
     k = torch.as_tensor(ch.k0[idx.numpy()])[:, None] + torch.arange(L)
     wins = torch.stack([model.noise.windows(seqs_u[j], kk)
                         for j, kk in zip(ch.seq[idx.numpy()], k)])
     log_psd = model.noise.encode(wins.reshape(-1, *wins.shape[2:]),
                                  kernels.torch_net_dtype).view(*corrected.shape[:2], 6)
-    e_R, e_v, e_p, var = losses.window_residuals(corrected[..., :3], corrected[..., 3:],
-                                                 ch.dt[idx], ch.R[idx], ch.v[idx], ch.p[idx], n,
-                                                 losses.decoupled_psd(torch.exp(log_psd)),
-                                                 gt_log_var, kernels.scan)
+    dt = ch.dt[idx]
+    w, a = step_inputs(corrected, dt, scheme)
+    psd = interval_psd(torch.exp(log_psd), scheme)
+    e_R, e_v, e_p, var = losses.window_residuals(w, a, dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
+                                                 losses.decoupled_psd(psd), gt_log_var,
+                                                 kernels.scan)
     return losses.masked_mean(losses.decoupled_nll_loss(e_R, e_v, e_p, var), valid)
 
 
@@ -306,7 +339,7 @@ def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
     """
     lin = model.linear
     A, c = (lin.A_g, lin.c_g) if stage == "gyro" else (lin.A_a, lin.c_a)
-    W = ch.u.shape[1] // n
+    W = ch.n_steps // n
     valid = ch.valid.view(-1, W)
 
     def residuals(theta, idx):
@@ -316,6 +349,7 @@ def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
         corr = u[..., :3] if stage == "gyro" else u[..., 3:]
         fit = corr @ theta[:9].view(3, 3).T + theta[9:]
         w, a = (fit, a) if stage == "gyro" else (w, fit)
+        w, a = step_inputs(torch.cat([w, a], -1), ch.dt[idx], model.cfg.integration)
         e_R, e_v, e_p, _ = losses.window_residuals(w, a, ch.dt[idx], ch.R[idx], ch.v[idx],
                                                    ch.p[idx], n)
         e = e_R if stage == "gyro" else torch.cat([e_v, e_p], -1)
@@ -356,19 +390,21 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
           noise: ImuNoise, dataset: str, seed: int = 0, resume: bool = False,
           progress: bool = True, stop_after_epochs: int | None = None,
           meta: dict | None = None, init: str | Path | None = None,
-          ode_input: str = "linear") -> ImuModel:
+          ode_input: str = "linear",
+          integration: Integration = Integration.MIDPOINT) -> ImuModel:
     """Train ``stages`` in order on ``seqs``; model directory and checkpoint in ``run_dir``.
 
     ``stop_after_epochs`` ends the run (checkpoint written) after that many epochs in
     total, as an interruption would; ``resume=True`` continues from the checkpoint.
     ``init``: a model directory trained on the same sequences and preset whose bias ODE
     and Linear weights start this run (e.g. to retrain only ``stages=['noise']``).
-    ``ode_input``: what the bias is subtracted from (:mod:`lbdu_gtsam.models`).
+    ``ode_input``: what the bias is subtracted from (:mod:`lbdu_gtsam.models`);
+    ``integration``: the scheme of every loss (module doc), recorded in the model's config.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
-    model = new_model(seqs, preset, noise, dataset, ode_input)
+    model = new_model(seqs, preset, noise, dataset, ode_input, Integration.parse(integration))
     dtype = model.cfg.torch_dtype
     gt_log_var = torch.nn.Parameter(torch.tensor(GT_LOG_VAR0, dtype=dtype))
     if init is not None:
@@ -510,8 +546,9 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
         with torch.no_grad():
             c = (model.ode_measurements(ch.u) - frozen_bias(model, "noise", ch.s, ch.dt, b_start))
         d = torch.float64
-        sets.append(horizons.horizon_set(c[..., :3].to(d), c[..., 3:].to(d), ch.dt.to(d),
-                                         ch.R.to(d), ch.v.to(d), ch.p.to(d), ch.valid, h))
+        w, a = step_inputs(c.to(d), ch.dt.to(d), model.cfg.integration)
+        sets.append(horizons.horizon_set(w, a, ch.dt.to(d), ch.R.to(d), ch.v.to(d), ch.p.to(d),
+                                         ch.valid, h))
     theta0 = np.r_[noise.white_psd(), noise.walk_psd(), B0_SIGMA0 ** 2, np.exp(GT_LOG_VAR0)]
     floor = np.full(horizons.N_THETA, np.nan)
     floor[horizons.WALK] = noise.walk_psd()

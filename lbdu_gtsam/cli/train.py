@@ -9,7 +9,7 @@ from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from lbdu_gtsam.choices import OdeInput
+    from lbdu_gtsam.choices import Integration, OdeInput
 
     p = sub.add_parser("train", help="train bias ODE, uncertainty model and Linear baseline")
     p.add_argument("--data", required=True, help="dataset root holding the split's sequence folders")
@@ -29,6 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ode-input", default="linear", choices=OdeInput.values(),
                    help="what the learned bias is subtracted from: the fitted Linear "
                         "calibration A u~ + c (default) or the raw samples (the paper)")
+    p.add_argument("--integration", default=Integration.MIDPOINT.value, choices=Integration.values(),
+                   help="how consecutive samples are integrated: midpoint rule (default) or "
+                        "the paper's zero-order hold (eq. 11); recorded in the model directory")
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=positive_int, default=None,
                    help="torch CPU threads (default: 1, or OMP_NUM_THREADS if set; "
@@ -78,6 +81,6 @@ def run(args: argparse.Namespace) -> int:
     train([prepare(s) for s in seqs], args.out, stages=stages, preset=PRESETS[args.preset],
           noise=seqs[0].noise, dataset=args.dataset, seed=args.seed, resume=args.resume,
           meta={"data": str(args.data), **domain_meta(seqs)}, init=args.init,
-          ode_input=args.ode_input)
+          ode_input=args.ode_input, integration=args.integration)
     print(f"model directory: {args.out}")
     return 0
