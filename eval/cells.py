@@ -199,7 +199,8 @@ def run_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
                     outage=f"{outage[0]:g}:{outage[1]:g}" if outage else None,
                     distortion=proto.get("distortion"), seed=cell.seed, init="gt",
                     duration_s=ctx.get("duration_s"),
-                    options=from_mapping(EstimatorOptions, ctx.get("options")))
+                    options=from_mapping(EstimatorOptions, ctx.get("options")),
+                    integration=ctx.get("integration"))
     result, metrics = run(cfg, cell_dir, seq)
     if metrics.get("diverged"):
         return diverged_cell(metrics, seq.dataset)
@@ -232,16 +233,18 @@ def run_openloop_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
     learned), gyro and (where the ground truth has velocities) strapdown integration from
     the ground-truth start; the position entries are None without strapdown."""
     from lbdu_gtsam.io.asl import load_sequence
-    from lbdu_gtsam.model_dir import load_model
+    from lbdu_gtsam.model_dir import load_model, resolve_integration
     from lbdu_gtsam.training.openloop import corrected_imu, open_loop
 
     info = ctx["sequences"][cell.sequence]
     seq = load_sequence(info["path"])
     models = ctx.get("models", {})
-    path = models.get(seq.dataset, models.get("*")) if cell.bias in ("linear", "learned") else None
+    own = models.get(seq.dataset, models.get("*"))
+    path = own if cell.bias in ("linear", "learned") else None
     w, a = corrected_imu(seq, cell.bias, load_model(path) if path else None)
     # Strapdown needs the GT velocity at the start (TUM-VI's mocap has none): gyro only there.
-    res = open_loop(seq, w, a, full=seq.gt.v_WB is not None)
+    res = open_loop(seq, w, a, full=seq.gt.v_WB is not None,
+                    integration=resolve_integration(ctx.get("integration"), own))
     _save_series(cell_dir, {k: res[k] for k in ("t_s", "aoe_deg", "pos_err_m") if k in res})
     keys = ("aoe_mean_deg", "aoe_max_deg", "aoe_rms_deg", "pos_mean_m", "pos_max_m",
             "vel_mean_mps")

@@ -27,6 +27,7 @@ import numpy as np
 from lbdu_gtsam.factors.preintegration import (ImuSegments, imu_params, imu_segments,
                                                preintegrate, to_gtsam_order)
 from lbdu_gtsam.imu_model import BoundImuModel
+from lbdu_gtsam.integration import interval_psd
 from lbdu_gtsam.types import GRAVITY_MPS2
 
 # Re-roll when B_i moves this far (max abs, per block) from the linearization:
@@ -60,11 +61,16 @@ class ImuInterval:
     def linearize(self, b_lin: np.ndarray) -> None:
         """Roll the ODE out from ``b_lin`` (GTSAM order) and re-preintegrate."""
         seg = self.seg
-        traj, Phi = self.model.rollout(seg.k_i, seg.k_j, to_gtsam_order(b_lin))
-        self.pim = preintegrate(self.model.imu, seg, self.model.noise_psd[seg.k],
-                                bias_ga=traj[seg.k - seg.k_i], params=imu_params(self.gravity_mps2))
+        m = self.model
+        traj, Phi = m.rollout(seg.k_i, seg.k_j, to_gtsam_order(b_lin))
+        samples = seg.samples
+        if samples[-1] > seg.k_j:   # the last step's end sample, one Euler step on
+            traj = np.vstack([traj, m.step(seg.k_j, traj[-1])[0]])
+        self.pim = preintegrate(m.imu, seg, interval_psd(m.noise_psd[samples], m.integration),
+                                bias_ga=traj[samples - seg.k_i], params=imu_params(self.gravity_mps2),
+                                integration=m.integration)
         self.b_lin = np.array(b_lin, dtype=float)
-        self.b_end = to_gtsam_order(traj[-1])
+        self.b_end = to_gtsam_order(traj[seg.k_j - seg.k_i])
         self.Phi = to_gtsam_order(Phi)
         self.Phi_bar = 0.5 * (np.eye(6) + self.Phi)
         # Native factor used only for its evaluateError (keys are placeholders).

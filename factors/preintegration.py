@@ -4,8 +4,10 @@ Bias order: the models use ``b = [b_g, b_a]``; GTSAM's ``imuBias.ConstantBias``
 vector (and its tangent space) is ``[b_a, b_g]``. Everything that touches a
 GTSAM bias goes through :func:`to_gtsam_order` / :func:`from_gtsam_bias`.
 
-Sampling: sample ``k`` is held constant over ``[t_k, t_{k+1})`` (zero-order
-hold, as the filters do), clipped to the keyframe interval ``[t_i, t_j)``. The
+Sampling: step ``k`` covers ``[t_k, t_{k+1})`` clipped to the keyframe interval
+``[t_i, t_j)``, with the step input of the model's integration scheme
+(:mod:`lbdu_gtsam.integration`: the mean of samples ``k`` and ``k+1``, or sample ``k``
+held), which GTSAM is fed as its measurement. The
 bias node of a keyframe at ``t_i`` is the model's bias at sample ``k_i``, the
 last sample at or before ``t_i`` (at most one IMU period, 5 ms, earlier), so
 consecutive intervals chain sample-exactly: ``k_j`` of one is ``k_i`` of the next.
@@ -18,7 +20,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
+from lbdu_gtsam.choices import Integration
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.integration import interval_inputs
 from lbdu_gtsam.types import GRAVITY_MPS2, ImuSamples
 
 _SWAP = np.r_[3:6, 0:3]
@@ -57,6 +61,12 @@ class ImuSegments:
     def duration_s(self) -> float:
         return float(self.dt_s.sum())
 
+    @property
+    def samples(self) -> np.ndarray:
+        """The samples at both ends of the steps, ``k[0] .. k[-1] + 1`` (the steps are
+        consecutive): the rows of a per-sample array that :func:`preintegrate` reads."""
+        return np.arange(self.k[0], self.k[-1] + 2)
+
 
 def imu_segments(t_ns: np.ndarray, t_i_ns: int, t_j_ns: int) -> ImuSegments:
     """Zero-order-hold segments of the samples ``t_ns`` (N,) int64 over ``[t_i, t_j)``."""
@@ -94,28 +104,33 @@ def combined_params(bias_walk_psd: np.ndarray,
 
 def preintegrate(imu: ImuSamples, seg: ImuSegments, psd: np.ndarray, *,
                  bias_ga: np.ndarray | None = None, bias_hat_ga: np.ndarray | None = None,
-                 params: gtsam.PreintegrationParams | None = None):
-    """Preintegrate ``seg`` with per-sample noise, in one of two ways:
+                 params: gtsam.PreintegrationParams | None = None,
+                 integration: Integration = Integration.MIDPOINT):
+    """Preintegrate ``seg`` with per-step noise, in one of two ways:
 
-    - ``bias_ga`` (n,6): a per-sample bias subtracted from the measurements; the
-      result's ``biasHat`` is zero (the learned factors' form);
+    - ``bias_ga`` (n+1,6): a per-sample bias (rows: ``seg.samples``) subtracted from
+      the measurements; the result's ``biasHat`` is zero (the learned factors' form);
     - ``bias_hat_ga`` (6,): raw measurements about a constant ``biasHat``, GTSAM's own
       first-order bias correction applying (the native factors' form).
 
-    ``psd`` (n,6) continuous-time densities squared ([gyro, accel]) are set on the
-    shared params before each sample, which is how GTSAM propagates a per-sample
-    covariance (its params are continuous-time; it divides by dt). With
-    :func:`combined_params` the result is a ``PreintegratedCombinedMeasurements``.
+    The corrected samples become step inputs by ``integration``; with ``biasHat`` they
+    are fed as ``input + biasHat``, so that GTSAM, subtracting it, integrates exactly
+    the step inputs of the corrected samples. ``psd`` (n,6) per-step continuous-time
+    densities squared ([gyro, accel]; :func:`lbdu_gtsam.integration.interval_psd` of
+    the samples') are set on the shared params before each step, which is how GTSAM
+    propagates a per-step covariance (its params are continuous-time; it divides by
+    dt). With :func:`combined_params` the result is a ``PreintegratedCombinedMeasurements``.
     """
     p = imu_params() if params is None else params
     combined = isinstance(p, gtsam.PreintegrationCombinedParams)
     cls = gtsam.PreintegratedCombinedMeasurements if combined else gtsam.PreintegratedImuMeasurements
-    gyro, accel = imu.gyro_radps[seg.k], imu.accel_mps2[seg.k]
-    if bias_ga is not None:
-        pim = cls(p, gtsam.imuBias.ConstantBias())
-        gyro, accel = gyro - bias_ga[:, :3], accel - bias_ga[:, 3:]
-    else:
-        pim = cls(p, to_gtsam_bias(bias_hat_ga))
+    b_hat = np.zeros(6) if bias_hat_ga is None else np.asarray(bias_hat_ga, dtype=float)
+    b = b_hat if bias_ga is None else np.asarray(bias_ga, dtype=float)
+    gyro = imu.gyro_radps[seg.samples] - b[..., :3]
+    accel = imu.accel_mps2[seg.samples] - b[..., 3:]
+    gyro, accel = interval_inputs(gyro, accel, seg.dt_s, integration)
+    gyro, accel = gyro + b_hat[:3], accel + b_hat[3:]
+    pim = cls(p, to_gtsam_bias(b_hat))
     for n in range(len(seg.k)):
         p.setGyroscopeCovariance(np.diag(psd[n, :3]))
         p.setAccelerometerCovariance(np.diag(psd[n, 3:]))

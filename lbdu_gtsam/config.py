@@ -5,7 +5,8 @@ A run file (:class:`RunFile`, ``lbdu run --print-config`` writes the defaults)::
 
     data: V2_02_medium        # ASL sequence folder
     estimator: msckf          # msckf | smoother | batch
-    imu: {model: null, bias: raw, noise: fixed, max_gap_s: null, gaps: error}
+    imu: {model: null, bias: raw, noise: fixed, max_gap_s: null, gaps: error,
+          integration: null}  # null: the model's scheme, else midpoint
     vision: {source: simulate, seed: 0}
     protocols: {outage: null, distortion: null}
     init: {mode: gt, start_ns: null}
@@ -26,7 +27,7 @@ and the same ``options`` as a run's::
 
     experiment: nominal
     data: /data                 # root holding euroc/ and/or tumvi/
-    imu: {models: [euroc=runs/euroc_model]}
+    imu: {models: [euroc=runs/euroc_model], integration: null}
     grid: {repeats: 3, estimators: [msckf, smoother], sequences: null, duration_s: null}
     protocols: {outage_start_s: 50.0}
     executor: {kind: local, workers: null, ray_address: null}
@@ -42,7 +43,7 @@ from pathlib import Path
 import yaml
 
 from lbdu_gtsam.choices import (BiasMode, Distortion, EstimatorName, Executor, ImuGapMode,
-                                InitMode, NoiseMode)
+                                InitMode, Integration, NoiseMode)
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval.experiments import OUTAGE_START_S
 from lbdu_gtsam.options import EstimatorOptions, from_mapping, to_mapping
@@ -51,13 +52,15 @@ from lbdu_gtsam.options import EstimatorOptions, from_mapping, to_mapping
 @dataclass(frozen=True)
 class ImuSection:
     """``model``: a model directory from ``lbdu train`` (needed unless raw + fixed);
-    ``max_gap_s``, ``gaps``: ``--max-imu-gap``, ``--imu-gaps`` (:mod:`lbdu_gtsam.imu_gaps`)."""
+    ``max_gap_s``, ``gaps``: ``--max-imu-gap``, ``--imu-gaps`` (:mod:`lbdu_gtsam.imu_gaps`);
+    ``integration``: ``--integration`` (None: the model's scheme, else midpoint)."""
 
     model: Path | None = None
     bias: BiasMode = BiasMode.RAW
     noise: NoiseMode = NoiseMode.FIXED
     max_gap_s: float | None = None
     gaps: ImuGapMode = ImuGapMode.ERROR
+    integration: Integration | None = None
 
 
 @dataclass(frozen=True)
@@ -163,7 +166,8 @@ def to_run_config(rf: RunFile):
                      noise=rf.imu.noise, vision=rf.vision.source, outage=rf.protocols.outage,
                      distortion=rf.protocols.distortion, seed=rf.vision.seed, init=rf.init.mode,
                      duration_s=rf.duration_s, options=rf.options, start_ns=rf.init.start_ns,
-                     max_imu_gap_s=rf.imu.max_gap_s, imu_gaps=rf.imu.gaps)
+                     max_imu_gap_s=rf.imu.max_gap_s, imu_gaps=rf.imu.gaps,
+                     integration=rf.imu.integration)
 
 
 def run_file_of(cfg) -> RunFile:
@@ -174,7 +178,8 @@ def run_file_of(cfg) -> RunFile:
         vision = "tracks:" + str(Path(vision[len("tracks:"):]).resolve())
     model = Path(cfg.model).resolve() if cfg.model is not None else None
     return RunFile(data=Path(cfg.data).resolve(), estimator=str(cfg.estimator),
-                   imu=ImuSection(model, cfg.bias, cfg.noise, cfg.max_imu_gap_s, cfg.imu_gaps),
+                   imu=ImuSection(model, cfg.bias, cfg.noise, cfg.max_imu_gap_s, cfg.imu_gaps,
+                                  cfg.integration),
                    vision=VisionSection(vision, cfg.seed),
                    protocols=ProtocolsSection(cfg.outage, cfg.distortion),
                    init=InitSection(cfg.init, cfg.start_ns), duration_s=cfg.duration_s,
@@ -209,9 +214,11 @@ def write_config(path: Path, data: Mapping) -> None:
 
 @dataclass(frozen=True)
 class ModelsSection:
-    """``models``: ``[DATASET=]DIR`` entries, as ``lbdu experiment --model``."""
+    """``models``: ``[DATASET=]DIR`` entries, as ``lbdu experiment --model``;
+    ``integration``: ``--integration`` (None: each model's scheme, else midpoint)."""
 
     models: tuple[str, ...] = ()
+    integration: Integration | None = None
 
 
 @dataclass(frozen=True)

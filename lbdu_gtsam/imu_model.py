@@ -11,6 +11,9 @@ per-sample inputs so the estimators' inner loops do no model bookkeeping.
   gyro (rad/s)^2/Hz then accel (m/s^2)^2/Hz. Discrete covariance is ``psd / dt``.
 - ``bias_walk_psd`` (6,): the bias diffusion, (rad/s^2)^2/Hz and (m/s^3)^2/Hz: the
   datasheet's, or the tuned constants' with ``noise='tuned'``.
+- ``integration``: how the estimators turn the corrected samples into step inputs
+  (:mod:`lbdu_gtsam.integration`); a model directory's own scheme unless overridden
+  (:func:`lbdu_gtsam.model_dir.resolve_integration`).
 
 The learned implementations (neural ODE, uncertainty network of
 ``lbdu_gtsam.models``) plug in through :class:`LearnedBiasDynamics` and
@@ -28,6 +31,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from lbdu_gtsam.choices import Integration
 from lbdu_gtsam.spline import knot_slopes
 from lbdu_gtsam.types import ImuNoise, ImuSamples, seconds
 
@@ -71,9 +75,11 @@ class BoundImuModel:
     bias: BiasDynamics
     noise_psd: np.ndarray
     bias_walk_psd: np.ndarray
+    integration: Integration = Integration.MIDPOINT
     dt_s: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        self.integration = Integration.parse(self.integration, "integration")
         self.dt_s = np.diff(seconds(self.imu.t_ns, int(self.imu.t_ns[0])))
 
     def step(self, k: int, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,10 +104,11 @@ def bias_walk_psd(noise: ImuNoise) -> np.ndarray:
     return np.r_[np.full(3, noise.gyro_walk ** 2), np.full(3, noise.accel_walk ** 2)]
 
 
-def bind_raw(imu: ImuSamples, noise: ImuNoise) -> BoundImuModel:
+def bind_raw(imu: ImuSamples, noise: ImuNoise,
+             integration: Integration = Integration.MIDPOINT) -> BoundImuModel:
     """The classic model: random-walk bias, datasheet noise."""
     return BoundImuModel(imu, RandomWalkBias(), fixed_noise_psd(noise, len(imu)),
-                         bias_walk_psd(noise))
+                         bias_walk_psd(noise), integration)
 
 
 def imu_inputs(imu: ImuSamples) -> np.ndarray:
@@ -217,7 +224,8 @@ def learned_noise_psd(model: "ImuModel", imu: ImuSamples) -> np.ndarray:
 
 
 def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = "raw",
-         noise: str = "fixed", noise_params: ImuNoise) -> BoundImuModel:
+         noise: str = "fixed", noise_params: ImuNoise,
+         integration: Integration | None = None) -> BoundImuModel:
     """Bind a model to one sequence.
 
     ``bias``: 'raw' (random walk, f = 0) or 'learned' (the ODE); ``noise``: 'fixed'
@@ -227,13 +235,17 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
     (for 'tuned' one with a ``tuned_noise`` attribute); it may be None only for 'raw' +
     'fixed'. The bias diffusion is the datasheet value except with 'tuned', whose walk
     densities it is. With the learned bias, the bound ``imu`` is :func:`ode_measurements`
-    (the ODE still reads the raw samples' spline).
+    (the ODE still reads the raw samples' spline). ``integration``: the estimators'
+    scheme; None: the model's (midpoint without a model), and one that contradicts the
+    model's warns (:func:`~lbdu_gtsam.model_dir.resolve_integration`).
     """
     from lbdu_gtsam.choices import BiasMode, NoiseMode
+    from lbdu_gtsam.model_dir import resolve_integration
 
     bias, noise = BiasMode.parse(bias, "bias"), NoiseMode.parse(noise, "noise")
+    integration = resolve_integration(integration, model)
     if bias == "raw" and noise == "fixed":
-        return bind_raw(imu, noise_params)
+        return bind_raw(imu, noise_params, integration)
     if model is None:
         raise ValueError(f"bias={bias!r}, noise={noise!r} needs a model directory")
     tuned = _tuned_noise(model) if noise == "tuned" else None
@@ -248,7 +260,7 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
                else fixed_noise_psd(noise_params, len(imu)))
         walk = bias_walk_psd(noise_params)
     meas = ode_measurements(model, imu) if bias == "learned" else imu
-    return BoundImuModel(meas, dyn, psd, walk)
+    return BoundImuModel(meas, dyn, psd, walk, integration)
 
 
 def _tuned_noise(model: "str | Path | ImuModel"):

@@ -21,9 +21,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lbdu_gtsam.choices import Integration
 from lbdu_gtsam.errors import DataError
 
 if TYPE_CHECKING:
+    from lbdu_gtsam.models import ImuModel
     from lbdu_gtsam.types import Sequence
 
 CONFIG = "config.json"
@@ -163,3 +165,42 @@ def check_domain(path: str | Path, seq: "Sequence") -> None:
     if why is not None and key not in _WARNED:
         _WARNED.add(key)
         warnings.warn(f"model {path}: {why}", DomainWarning, stacklevel=2)
+
+
+def read_integration(path: str | Path) -> Integration:
+    """The integration scheme a model directory was trained with (``model.integration``
+    in ``config.json``); a directory from before the field: 'zoh', as it was trained."""
+    cfg = _read_config(Path(path))
+    return Integration.parse(cfg["model"].get("integration", Integration.ZOH),
+                             Path(path) / CONFIG, "model.integration")
+
+
+class IntegrationWarning(UserWarning):
+    """A model used under another integration scheme than it was trained with."""
+
+
+_WARNED_SCHEME: set[tuple[str, str]] = set()
+
+
+def resolve_integration(requested: "Integration | str | None",
+                        model: "str | Path | ImuModel | None") -> Integration:
+    """The scheme to integrate with: ``requested`` (``--integration``) if given, else the
+    model's (a directory or a loaded model), else midpoint. A request that contradicts
+    the model's scheme is honoured and warns once per model and scheme, naming both."""
+    if model is None:
+        return Integration.MIDPOINT if requested is None else Integration.parse(requested,
+                                                                                "--integration")
+    if isinstance(model, (str, Path)):
+        own, name = read_integration(model), str(Path(model).resolve())
+    else:
+        own, name = model.cfg.integration, f"model {id(model)}"
+    if requested is None:
+        return own
+    requested = Integration.parse(requested, "--integration")
+    if requested != own and (name, requested.value) not in _WARNED_SCHEME:
+        _WARNED_SCHEME.add((name, requested.value))
+        warnings.warn(f"model {model if isinstance(model, (str, Path)) else 'given'} was "
+                      f"trained with --integration {own}, used here with --integration "
+                      f"{requested}: its learned bias and noise were fitted to the other "
+                      "scheme's residuals", IntegrationWarning, stacklevel=2)
+    return requested

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from lbdu_gtsam.choices import (BiasMode, Distortion, EstimatorName, ImuGapMode, InitMode,
-                                NoiseMode)
+                                Integration, NoiseMode)
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, default_options
 from lbdu_gtsam.health import assess
@@ -75,12 +75,15 @@ class RunConfig:
     start_ns: int | None = None  # --init gt only: start at the first sample at or after this
     max_imu_gap_s: float | None = None  # None: IMU_GAP_PERIODS x the median interval
     imu_gaps: ImuGapMode = ImuGapMode.ERROR
+    integration: Integration | None = None  # None: the model's scheme, else midpoint
 
     def __post_init__(self) -> None:
         self.bias = BiasMode.parse(self.bias, "--bias")
         self.noise = NoiseMode.parse(self.noise, "--noise")
         self.init = InitMode.parse(self.init, "--init")
         self.imu_gaps = ImuGapMode.parse(self.imu_gaps, "--imu-gaps")
+        if self.integration is not None:
+            self.integration = Integration.parse(self.integration, "--integration")
         if self.distortion is not None:
             self.distortion = Distortion.parse(self.distortion, "--distortion")
         from lbdu_gtsam.options import EstimatorOptions
@@ -143,7 +146,8 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
     if seq is None:
         seq = load_sequence(cfg.data)
     try:
-        model = bind(seq.imu, cfg.model, bias=cfg.bias, noise=cfg.noise, noise_params=seq.noise)
+        model = bind(seq.imu, cfg.model, bias=cfg.bias, noise=cfg.noise, noise_params=seq.noise,
+                     integration=cfg.integration)
     except ValueError as e:
         raise DataError("--model/--bias/--noise", str(e)) from None
     if cfg.model is not None and (cfg.bias, cfg.noise) != ("raw", "fixed"):

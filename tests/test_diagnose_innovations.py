@@ -44,7 +44,7 @@ def zoh_problem(duration_s: float, seed: int, sigma_px: float) -> EstimationProb
     seq = dataclasses.replace(seq, imu=ImuSamples(seq.imu.t_ns, u[:, :3], u[:, 3:]))
     tracks = simulate_tracks(seq, seed=seed, config=SynthConfig(outlier_fraction=0.0))
     x0 = InitialState(int(seq.imu.t_ns[0]), R[0], v[0], seq.gt.p_WB[0], np.zeros(6))
-    return EstimationProblem(seq, bind_raw(seq.imu, seq.noise), tracks, x0,
+    return EstimationProblem(seq, bind_raw(seq.imu, seq.noise, "zoh"), tracks, x0,
                              from_mapping(EstimatorOptions, {"camera": {"sigma_px": sigma_px}}))
 
 

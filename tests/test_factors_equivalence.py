@@ -10,6 +10,10 @@ What "same" means:
   covariance: the bias walk inside the interval also inflates the nav blocks and
   correlates them with the bias residual. Its optimum therefore differs by the
   effect of that weighting only: about 1e-7 here, bounded at 1e-5 (m, rad, m/s).
+
+Both integration schemes: the native factors are fed each step's input written out
+here with GTSAM's own ``Rot3.Expmap`` (zero-order hold: sample ``k``; midpoint: the
+mean of samples ``k``, ``k+1`` about the bias, the accel rotated by half the step).
 """
 
 from __future__ import annotations
@@ -29,13 +33,13 @@ from lbdu_gtsam.io.asl import load_sequence
 N_KF = 21  # keyframes: 1 s of V1_02 at the 20 Hz camera stamps
 
 
-@pytest.fixture(scope="module")
-def setup(euroc_root):
+@pytest.fixture(scope="module", params=["zoh", "midpoint"])
+def setup(euroc_root, request):
     seq = load_sequence(euroc_root / "V1_02_medium")
     t = seq.cam_t_ns[seq.cam_t_ns > seq.gt.t_ns[0] + int(5e9)][:N_KF]
     gt = seq.gt.interpolate(t)
     b0 = np.r_[gt.b_g[0], gt.b_a[0]]
-    model = bind_raw(seq.imu, seq.noise)
+    model = bind_raw(seq.imu, seq.noise, request.param)
     # No re-roll: GTSAM's native factors never re-preintegrate either.
     ivs = [ImuInterval(model, t[i], t[i + 1], b0, reroll_threshold=None) for i in range(N_KF - 1)]
     return seq, gt, b0, ivs
@@ -54,8 +58,14 @@ def native_pim(seq, iv, b0, combined: bool):
     p.setIntegrationCovariance(np.zeros((3, 3)))
     cls = gtsam.PreintegratedCombinedMeasurements if combined else gtsam.PreintegratedImuMeasurements
     pim = cls(p, to_gtsam_bias(b0))
+    g, a = seq.imu.gyro_radps, seq.imu.accel_mps2
     for k, dt in zip(iv.seg.k, iv.seg.dt_s):
-        pim.integrateMeasurement(seq.imu.accel_mps2[k], seq.imu.gyro_radps[k], float(dt))
+        if iv.model.integration == "zoh":
+            pim.integrateMeasurement(a[k], g[k], float(dt))
+            continue
+        w = 0.5 * (g[k] + g[k + 1]) - b0[:3]
+        acc = gtsam.Rot3.Expmap(0.5 * w * dt).matrix() @ (0.5 * (a[k] + a[k + 1]) - b0[3:])
+        pim.integrateMeasurement(acc + b0[3:], w + b0[:3], float(dt))
     return pim
 
 

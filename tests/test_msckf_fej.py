@@ -192,7 +192,8 @@ def _filter_errors(s, fej: bool, sigma_px: float):
 
     x0 = InitialState(int(s.seq.imu.t_ns[0]), s.R_WB[0], s.v_WB[0], s.p_WB[0], s.b[0])
     opts = EstimatorOptions(msckf=MsckfOptions(fej=fej), camera=CameraOptions(sigma_px=sigma_px))
-    res = run_msckf(EstimationProblem(s.seq, bind_raw(s.seq.imu, s.seq.noise), s.tracks, x0, opts))
+    raw = bind_raw(s.seq.imu, s.seq.noise, "zoh")  # msckf_synth's scheme
+    res = run_msckf(EstimationProblem(s.seq, raw, s.tracks, x0, opts))
     k = np.searchsorted(s.seq.imu.t_ns, res.t_ns)
     R = so3.quat_to_matrix(res.q_WB_wxyz)
     return res, np.c_[so3.log(np.swapaxes(R, 1, 2) @ s.R_WB[k]), s.p_WB[k] - res.p_WB]

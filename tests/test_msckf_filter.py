@@ -69,7 +69,7 @@ def _errors(s: msckf_synth.Synthetic, res) -> np.ndarray:
 
 
 def _run(s, model=None, tracks="same", x0=None, **msckf):
-    model = model or bind_raw(s.seq.imu, s.seq.noise)
+    model = model or bind_raw(s.seq.imu, s.seq.noise, "zoh")
     tracks = s.tracks if isinstance(tracks, str) else tracks
     options = EstimatorOptions(msckf=MsckfOptions(**msckf))
     return run_msckf(EstimationProblem(s.seq, model, tracks, x0 or _x0(s), options))
@@ -79,7 +79,8 @@ def test_noise_free_data_is_tracked_exactly():
     """On data integrated with the filter's own zero-order hold (``msckf_synth``):
     no model error at all, so the estimate is the truth to rounding."""
     s = msckf_synth.make(5.0, seed=3, sigma_px=0.0, imu_noise=False, n_landmarks=400)
-    res = run_msckf(EstimationProblem(s.seq, bind_raw(s.seq.imu, s.seq.noise), s.tracks, _x0(s),
+    raw = bind_raw(s.seq.imu, s.seq.noise, "zoh")  # the data's own scheme
+    res = run_msckf(EstimationProblem(s.seq, raw, s.tracks, _x0(s),
                                       EstimatorOptions(camera=CameraOptions(sigma_px=0.1))))
     e = _errors(s, res)
     assert res.diagnostics["features_used"] > 100
@@ -124,9 +125,9 @@ def test_zero_bias_ode_equals_the_random_walk_filter():
             return b + np.zeros(6) * dt, np.zeros((6, 6))
 
     s = _sim(4.0, seed=5)
-    raw = bind_raw(s.seq.imu, s.seq.noise)
+    raw = bind_raw(s.seq.imu, s.seq.noise, "zoh")
     ode = BoundImuModel(s.seq.imu, ZeroOde(), fixed_noise_psd(s.seq.noise, len(s.seq.imu)),
-                        raw.bias_walk_psd)
+                        raw.bias_walk_psd, "zoh")
     a, b = _run(s, raw), _run(s, ode)
     for name in ("p_WB", "q_WB_wxyz", "v_WB", "b", "cov_diag"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-12)
@@ -143,8 +144,8 @@ def test_learned_bias_path_uses_the_model_mean_and_jacobian():
             return b - b / tau * dt, -np.eye(6) / tau
 
     s = _sim(2.0, seed=6)
-    raw = bind_raw(s.seq.imu, s.seq.noise)
-    model = BoundImuModel(s.seq.imu, Decay(), raw.noise_psd, raw.bias_walk_psd)
+    raw = bind_raw(s.seq.imu, s.seq.noise, "zoh")
+    model = BoundImuModel(s.seq.imu, Decay(), raw.noise_psd, raw.bias_walk_psd, "zoh")
     x0 = dataclasses.replace(_x0(s), b=np.r_[0.01, -0.02, 0.005, 0.1, 0.05, -0.2])
     res = _run(s, model, tracks=None, x0=x0)
     n = np.searchsorted(s.seq.imu.t_ns, res.t_ns)           # samples since the start
@@ -198,7 +199,7 @@ def test_dropped_imu_samples_stop_the_run_or_are_bridged(nominal):
     imu = ImuSamples(t[keep], s.seq.imu.gyro_radps[keep], s.seq.imu.accel_mps2[keep])
     seq = Sequence("gappy", s.seq.path, imu, s.seq.noise, s.seq.gt, s.seq.cam_t_ns, None,
                    s.seq.calib, "sim")
-    problem = EstimationProblem(seq, bind_raw(imu, seq.noise), s.tracks, _x0(s))
+    problem = EstimationProblem(seq, bind_raw(imu, seq.noise, "zoh"), s.tracks, _x0(s))
     first_s = (t[299] - seq.t0_ns) * 1e-9
     with pytest.raises(DataError, match=rf"3 gap\(s\).*the first, {first_s:.3f} s after the "
                        rf"sequence start \(t_ns {t[299]}\), lasts 0\.105 s"):
@@ -304,7 +305,7 @@ def test_zero_velocity_updates_hold_the_still_start():
     g = seq.gt.interpolate(np.array([seq.imu.t_ns[0]]))
     x0 = InitialState(int(seq.imu.t_ns[0]), g.R_WB[0], g.v_WB[0], g.p_WB[0], np.zeros(6))
     runs = {name: run_msckf(EstimationProblem(
-                seq, bind_raw(seq.imu, seq.noise), tracks, x0,
+                seq, bind_raw(seq.imu, seq.noise, "zoh"), tracks, x0,
                 from_mapping(EstimatorOptions, {"camera": {"sigma_px": 0.5}, **opts})))
             for name, opts in (("with", {}), ("without", {"rest": {"disparity_px": 0.0}}))}
     gt = seq.gt.interpolate(runs["with"].t_ns)

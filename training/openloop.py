@@ -12,7 +12,8 @@ so every mode that takes a b0 gets the same one):
   'linear'; b0 is then the rule applied to the calibrated gyro).
 
 Integration starts at the first IMU sample the ground truth covers and uses the
-torch preintegration (float64), the same recursion the models were trained with.
+torch preintegration (float64), the same recursion the models were trained with, on
+the step inputs of ``integration`` (:mod:`lbdu_gtsam.integration`).
 AOE_k = ``|Log(R^_k^T R_k)|`` in degrees at every covered IMU sample.
 """
 
@@ -20,10 +21,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from lbdu_gtsam.choices import OpenLoopMode
+from lbdu_gtsam.choices import Integration, OpenLoopMode
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.imu_gaps import ImuGapOptions, check_gaps
 from lbdu_gtsam.imu_model import LearnedBiasDynamics, ode_measurements
+from lbdu_gtsam.integration import interval_inputs
 from lbdu_gtsam.training.data import STARTS_AT_REST, gt_at_imu, initial_bias
 from lbdu_gtsam.types import Sequence, seconds
 
@@ -57,12 +59,14 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
 
 
 def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False,
-              max_imu_gap_s: float | None = None) -> dict:
+              max_imu_gap_s: float | None = None,
+              integration: Integration = Integration.MIDPOINT) -> dict:
     """Integrate from the GT state at the first covered sample; errors against GT.
 
     An IMU gap longer than ``max_imu_gap_s`` (:mod:`lbdu_gtsam.imu_gaps`; nothing
     bridges one without vision) is a :class:`DataError` naming it.
 
+    ``w``, ``a``: the corrected samples (:func:`corrected_imu`).
     Returns ``t_s`` (M,) since that sample, ``aoe_deg`` (M,), summary ``mean``/``max``/``rms``
     (deg), and with ``full`` position/velocity error norms (m, m/s) and their summaries.
     """
@@ -83,8 +87,10 @@ def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False,
     dt = np.diff(seconds(seq.imu.t_ns, seq.t0_ns))[k0:]
     T = torch.float64
     with torch.no_grad():
-        pre = preintegrate(torch.as_tensor(w[k0:-1], dtype=T), torch.as_tensor(a[k0:-1], dtype=T),
-                           torch.as_tensor(dt, dtype=T))
+        dt_t = torch.as_tensor(dt, dtype=T)
+        ws, as_ = interval_inputs(torch.as_tensor(w[k0:], dtype=T),
+                                  torch.as_tensor(a[k0:], dtype=T), dt_t, integration)
+        pre = preintegrate(ws, as_, dt_t)
         R, v, p = predict(torch.as_tensor(R_gt[k0], dtype=T), torch.as_tensor(v_gt[k0], dtype=T),
                           torch.as_tensor(p_gt[k0], dtype=T), pre)
         m = ok[k0:]

@@ -69,3 +69,13 @@ def nonneg_int(text: str) -> int:
 def add_overwrite(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="empty a non-empty --out first (default: refuse it, exit 2)")
+
+
+def add_integration(p: argparse.ArgumentParser) -> None:
+    """``--integration``: the IMU integration scheme (:mod:`lbdu_gtsam.integration`)."""
+    from lbdu_gtsam.choices import Integration
+
+    p.add_argument("--integration", default=None, choices=Integration.values(),
+                   help="how consecutive IMU samples are integrated: midpoint rule or the "
+                        "paper's zero-order hold (eq. 11); default: the --model's recorded "
+                        "scheme (zoh for a model from before the record), else midpoint")

@@ -6,7 +6,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_float, probability
+from lbdu_gtsam.cli.args import (add_integration, add_overwrite, nonneg_int, positive_float,
+                                 probability)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -18,6 +19,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mode", choices=["raw", "linear", "learned"],
                    help="residuals under the raw measurements, the model's Linear calibration "
                    "or its learned bias and noise (default: learned with --model, else raw)")
+    add_integration(p)
     p.add_argument("--out", required=True, help="output folder (new or empty)")
     add_overwrite(p)
     p.add_argument("--window", type=positive_float, default=1.0, help="trace window, s (default 1)")
@@ -46,16 +48,18 @@ def run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.errors import DataError
     from lbdu_gtsam.io.asl import load_sequence
     from lbdu_gtsam.io.out_dir import prepare_out_dir
+    from lbdu_gtsam.model_dir import resolve_integration
 
     inputs = tuple(args.data + (args.train or []) + ([args.model] if args.model else []))
     prepare_out_dir(args.out, overwrite=args.overwrite, inputs=inputs)
     data = [load_sequence(p) for p in args.data]
     train = [load_sequence(p) for p in args.train] if args.train else None
     mode = args.mode or ("learned" if args.model else "raw")
-    model = ModelBinding(args.model, mode, data + (train or []))
+    scheme = resolve_integration(args.integration, args.model)
+    model = ModelBinding(args.model, mode, data + (train or []), scheme)
     opts = pipeline.Options(trace_window_s=args.window, segment_s=args.segment,
                             alpha=args.alpha)
-    name = mode if mode == "raw" else f"{mode} ({args.model})"
+    name = (mode if mode == "raw" else f"{mode} ({args.model})") + f", {scheme} integration"
     vio = None
     if args.vision:
         if args.vision.startswith("tracks:") and len(data) > 1:
@@ -65,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
                    EstimatorOptions(camera=CameraOptions(sigma_px=args.sigma_px)))
         vo = innovations.VisionOptions(
             args.vision, tuple(e.strip() for e in args.estimators.split(",") if e.strip()),
-            args.seed, args.duration, options, args.alpha)
+            args.seed, args.duration, options, args.alpha, scheme)
         vio = innovations.Estimators(vo, args.model, mode)
     d = pipeline.diagnose(data, train, opts, model, name, vio)
     out = report.write(d, args.out)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from lbdu_gtsam.cli.args import add_integration
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("integrate", help="open-loop gyro (and strapdown) integration vs ground truth")
@@ -15,6 +17,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-imu-gap", type=float, metavar="S",
                    help="a longer IMU sample interval stops with exit 2, s (default 5 x the "
                    "median interval)")
+    add_integration(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--plot", help="write AOE over time to this image file")
     p.set_defaults(func=run)
@@ -22,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.io.asl import load_sequence
-    from lbdu_gtsam.model_dir import check_domain, load_model
+    from lbdu_gtsam.model_dir import check_domain, load_model, resolve_integration
     from lbdu_gtsam.training.openloop import corrected_imu, open_loop
 
     seq = load_sequence(args.data)
@@ -30,13 +33,15 @@ def run(args: argparse.Namespace) -> int:
     if model is not None and args.mode in ("linear", "learned"):
         check_domain(args.model, seq)
     w, a = corrected_imu(seq, args.mode, model)
-    res = open_loop(seq, w, a, full=args.full, max_imu_gap_s=args.max_imu_gap)
+    scheme = resolve_integration(args.integration, model)
+    res = open_loop(seq, w, a, full=args.full, max_imu_gap_s=args.max_imu_gap,
+                    integration=scheme)
     summary = {k: v for k, v in res.items() if not hasattr(v, "shape")}
-    summary["mode"] = args.mode
+    summary["mode"], summary["integration"] = args.mode, scheme.value
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        line = (f"{seq.name} {args.mode}: AOE mean {res['aoe_mean_deg']:.3f} deg, "
+        line = (f"{seq.name} {args.mode} ({scheme}): AOE mean {res['aoe_mean_deg']:.3f} deg, "
                 f"max {res['aoe_max_deg']:.3f} deg over {res['t_s'][-1]:.1f} s")
         if args.full:
             line += (f"; position error mean {res['pos_mean_m']:.2f} m, max {res['pos_max_m']:.2f} m; "

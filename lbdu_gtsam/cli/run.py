@@ -6,7 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from lbdu_gtsam.cli.args import add_overwrite, nonneg_int, positive_float, positive_int
+from lbdu_gtsam.cli.args import (add_integration, add_overwrite, nonneg_int, positive_float,
+                                 positive_int)
 
 # Each flag's place in the config file (lbdu_gtsam.config.RunFile); a flag given wins.
 FLAG_KEYS = {"data": "data", "estimator": "estimator", "model": "imu.model", "bias": "imu.bias",
@@ -14,7 +15,8 @@ FLAG_KEYS = {"data": "data", "estimator": "estimator", "model": "imu.model", "bi
              "outage": "protocols.outage", "distortion": "protocols.distortion",
              "init": "init.mode", "duration": "duration_s",
              "sigma_px": "options.camera.sigma_px", "window": "options.msckf.window",
-             "max_imu_gap": "imu.max_gap_s", "imu_gaps": "imu.gaps"}
+             "max_imu_gap": "imu.max_gap_s", "imu_gaps": "imu.gaps",
+             "integration": "imu.integration"}
 
 
 class _PrintConfig(argparse.Action):
@@ -54,6 +56,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--noise", choices=NoiseMode.values(),
                    help="datasheet noise densities (default fixed) or the learned uncertainty "
                    "model")
+    add_integration(p)
     p.add_argument("--vision",
                    help="simulate (default) | tracks:FILE (saved tracks or EqVIO csv) | klt | none")
     p.add_argument("--outage", metavar="S:D", help="drop all features from S s for D s")

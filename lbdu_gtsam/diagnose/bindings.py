@@ -30,7 +30,7 @@ from typing import Iterable
 import numpy as np
 import torch
 
-from lbdu_gtsam.choices import ModelMode
+from lbdu_gtsam.choices import Integration, ModelMode
 from lbdu_gtsam.diagnose.residuals import InputModel, RawInputs
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.imu_model import BoundImuModel, bind, fixed_noise_psd
@@ -45,7 +45,9 @@ class ModelInputs:
     ``psd`` (N,6) densities squared, (rad/s)^2/Hz and (m/s^2)^2/Hz.
     """
 
-    def __init__(self, measure, b: np.ndarray | None, psd: np.ndarray) -> None:
+    def __init__(self, measure, b: np.ndarray | None, psd: np.ndarray,
+                 integration: Integration) -> None:
+        self.integration = integration
         self._measure = measure
         self._b = None if b is None else torch.as_tensor(b, dtype=torch.float64)
         self._psd = torch.as_tensor(psd, dtype=torch.float64)
@@ -68,12 +70,17 @@ class ModelBinding:
 
     Binding is cached per sample array (the pipeline asks for the same sequence's
     model once per window length), so the ODE rollout and the uncertainty net run
-    once per distinct sequence.
+    once per distinct sequence. ``integration``: the residuals' scheme; None: the model
+    directory's (:func:`~lbdu_gtsam.model_dir.resolve_integration`).
     """
 
     def __init__(self, model_dir: str | Path | None, mode: str = "learned",
-                 sequences: Iterable[Sequence] = ()) -> None:
+                 sequences: Iterable[Sequence] = (),
+                 integration: Integration | None = None) -> None:
+        from lbdu_gtsam.model_dir import resolve_integration
+
         self.mode = mode = ModelMode.parse(mode, "--mode")
+        self.integration = resolve_integration(integration, model_dir)
         self.model = None
         if mode != "raw":
             if model_dir is None:
@@ -96,17 +103,19 @@ class ModelBinding:
 
     def _bind(self, seq: Sequence) -> InputModel:
         if self.mode == "raw":
-            return RawInputs(seq.noise)
+            return RawInputs(seq.noise, self.integration)
         dtype = self.model.cfg.torch_dtype
         if self.mode == "linear":
             return ModelInputs(_in_dtype(self.model.linear, dtype), None,
-                               fixed_noise_psd(seq.noise, len(seq.imu)))
+                               fixed_noise_psd(seq.noise, len(seq.imu)), self.integration)
         bound = self._bound(seq)
         b = bound.bias.trajectory(self._b0(seq, bound))
-        return ModelInputs(_in_dtype(self.model.ode_measurements, dtype), b, bound.noise_psd)
+        return ModelInputs(_in_dtype(self.model.ode_measurements, dtype), b, bound.noise_psd,
+                           self.integration)
 
     def _bound(self, seq: Sequence) -> BoundImuModel:
-        return bind(seq.imu, self.model, bias="learned", noise="learned", noise_params=seq.noise)
+        return bind(seq.imu, self.model, bias="learned", noise="learned", noise_params=seq.noise,
+                    integration=self.integration)
 
     def _b0(self, seq: Sequence, bound: BoundImuModel) -> np.ndarray:
         from lbdu_gtsam.training.data import initial_bias

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats as sps
 
+from lbdu_gtsam.choices import Integration
 from lbdu_gtsam.diagnose import stats
 from lbdu_gtsam.diagnose.calibration import GRAVITY_TERM, ImuCalibration
 from lbdu_gtsam.errors import DataError
@@ -58,7 +59,8 @@ ESTIMATORS = ("msckf", "smoother", "batch")
 class VisionOptions:
     """``vision``: the runner's ``--vision`` (simulate, tracks:FILE, klt);
     ``options``: the estimators' settings; ``duration_s``: stop the
-    estimators this long after the start (None: the whole sequence)."""
+    estimators this long after the start (None: the whole sequence); ``integration``:
+    the estimators' scheme (None: the model's, :func:`lbdu_gtsam.imu_model.bind`)."""
 
     vision: str = "simulate"
     estimators: tuple[str, ...] = ESTIMATORS
@@ -66,6 +68,7 @@ class VisionOptions:
     duration_s: float | None = None
     options: EstimatorOptions = field(default_factory=EstimatorOptions)
     alpha: float = 0.01
+    integration: Integration | None = None
 
     def __post_init__(self) -> None:
         bad = [e for e in self.estimators if e not in ESTIMATORS]
@@ -152,7 +155,7 @@ def _problem(seq: Sequence, vo: VisionOptions, model_dir: str | Path | None, mod
     cfg = RunConfig(data=seq.path, model=Path(model_dir) if learned else None,
                     bias="learned" if learned else "raw", noise="learned" if learned else "fixed",
                     vision=vo.vision, seed=vo.seed, duration_s=vo.duration_s,
-                    options=vo.options, start_ns=start_ns)
+                    options=vo.options, start_ns=start_ns, integration=vo.integration)
     return build_problem(cfg, seq)
 
 

@@ -1,7 +1,9 @@
 """Preintegration residuals against ground truth over non-overlapping windows.
 
 For a window from sample ``i`` to ``j = i + L`` the model's corrected inputs,
-taken at each step's middle (midpoint rule), are preintegrated (:func:`lbdu_gtsam.preintegration.preintegrate`) and propagated from
+made step inputs by the model's ``integration`` (:mod:`lbdu_gtsam.integration`; the
+midpoint rule by default: the zero-order hold lags by half a sample, which reads as a
+time offset of the sensor), are preintegrated (:func:`lbdu_gtsam.preintegration.preintegrate`) and propagated from
 the ground-truth state at ``i`` (:func:`~lbdu_gtsam.preintegration.predict`); the
 residuals are the paper's::
 
@@ -30,7 +32,9 @@ import numpy as np
 import torch
 
 from lbdu_gtsam import so3, torch_so3
+from lbdu_gtsam.choices import Integration
 from lbdu_gtsam.errors import DataError
+from lbdu_gtsam.integration import interval_inputs, interval_psd
 from lbdu_gtsam.preintegration import predict, preintegrate
 from lbdu_gtsam.types import GRAVITY_MPS2, ImuNoise, Sequence, seconds
 
@@ -91,8 +95,11 @@ class InputModel(Protocol):
     """What the diagnosis needs of an IMU model, in torch: corrected inputs and noise.
 
     ``u`` (W,L+1,6) raw ``[gyro rad/s, accel m/s^2]`` at samples ``idx`` (W,L+1) of the
-    bound sequence; ``corrected`` must be differentiable in ``u``.
+    bound sequence; ``corrected`` must be differentiable in ``u``. ``integration``: how
+    the residuals integrate the corrected samples.
     """
+
+    integration: Integration
 
     def corrected(self, u: torch.Tensor, idx: np.ndarray) -> torch.Tensor: ...
 
@@ -102,7 +109,8 @@ class InputModel(Protocol):
 class RawInputs:
     """The classic model: inputs as measured (bias handled as a nuisance), datasheet noise."""
 
-    def __init__(self, noise: ImuNoise) -> None:
+    def __init__(self, noise: ImuNoise, integration: Integration = Integration.MIDPOINT) -> None:
+        self.integration = Integration.parse(integration, "integration")
         self._psd = torch.tensor([noise.gyro_noise ** 2] * 3 + [noise.accel_noise ** 2] * 3,
                                  dtype=torch.float64)
 
@@ -154,21 +162,16 @@ def residual_fn(seq: Sequence, gt: GtAtImu, starts: np.ndarray, length: int,
     R_i, v_i, p_i = (torch.tensor(x[starts], **f64) for x in (gt.R_WB, gt.v_WB, gt.p_WB))
     R_k, v_k, p_k = (torch.tensor(x[at], **f64) for x in (gt.R_WB, gt.v_WB, gt.p_WB))
     dt_t = torch.tensor(dt, **f64)
-    psd = model.noise_psd(idx[:, :-1])
+    scheme = model.integration
+    psd = interval_psd(model.noise_psd(idx), scheme)
     pts = torch.as_tensor(points)
 
     def f(u: torch.Tensor, bias: torch.Tensor | None = None, with_cov: bool = False):
         uc = model.corrected(u, idx)
         if bias is not None:
             uc = uc - bias
-        # Midpoint rule: each step's two samples averaged, the acceleration rotated to
-        # the step's middle (preintegrate holds it in the step's start frame). Holding
-        # the first sample instead (zero-order hold) lags by half a sample, which
-        # would read as a time offset of the sensor.
-        um = 0.5 * (uc[:, 1:] + uc[:, :-1])
-        w_mid = um[..., :3]
-        a_mid = (torch_so3.exp(0.5 * w_mid * dt_t[..., None]) @ um[..., 3:, None])[..., 0]
-        pre = preintegrate(w_mid, a_mid, dt_t, psd if with_cov else None)
+        w, a = interval_inputs(uc[..., :3], uc[..., 3:], dt_t, scheme)
+        pre = preintegrate(w, a, dt_t, psd if with_cov else None)
         R, v, p = predict(R_i, v_i, p_i, pre, gravity)
         R, v, p = R[:, pts], v[:, pts], p[:, pts]
         e_R = torch_so3.log(R_k.transpose(-1, -2) @ R)

@@ -2,8 +2,9 @@
 
 Propagation runs at every IMU sample with the bias mean from ``model.step`` (a
 learned Euler step, or constant for the random walk) and the per-sample noise
-densities of ``model.noise_psd``; a camera stamp inside a sample interval splits
-it, so clones sit exactly at the camera times. Each frame: clone the pose, update
+densities of ``model.noise_psd``, the samples made step inputs by ``model.integration``
+(:mod:`lbdu_gtsam.integration`); a camera stamp inside a sample interval splits
+it, so clones sit exactly at the camera times (both parts take the interval's inputs). Each frame: clone the pose, update
 with the tracks that ended and with those seen by the oldest clone when the
 window is full, then marginalize that clone.
 
@@ -27,6 +28,7 @@ from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import (Divergence, DivergenceKind, EstimationProblem,
                                   EstimatorResult, Innovations)
 from lbdu_gtsam.imu_gaps import ImuGap, bridge_psd
+from lbdu_gtsam.integration import step_inputs, step_psd
 from lbdu_gtsam.msckf import update as upd
 from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
@@ -124,7 +126,7 @@ class _Propagator:
 
     def to(self, t_ns: int) -> None:
         st = self.state
-        ks, hs, bs, Fs = [], [], [], []
+        ks, hs, bs, bs_next, Fs = [], [], [], [], []
         b = st.b
         while self.now < t_ns:
             k = self.k
@@ -133,6 +135,7 @@ class _Propagator:
             ks.append(k)
             hs.append((end - self.now) * 1e-9)
             bs.append(b)
+            bs_next.append(b_next)
             Fs.append(F)
             self.now = end
             if end == self.t[k + 1]:
@@ -143,13 +146,15 @@ class _Propagator:
         t0 = time.perf_counter()
         ks_a = np.asarray(ks)
         h = np.asarray(hs)
-        bs_a = np.asarray(bs)
-        w = self.gyro[ks_a] - bs_a[:, :3]
-        a = self.acc[ks_a] - bs_a[:, 3:]
+        b0, b1 = np.asarray(bs), np.asarray(bs_next)
+        scheme = self.model.integration
+        w, a = step_inputs(self.gyro[ks_a] - b0[:, :3], self.acc[ks_a] - b0[:, 3:],
+                           self.gyro[ks_a + 1] - b1[:, :3], self.acc[ks_a + 1] - b1[:, 3:],
+                           h, scheme)
         dR = so3.exp(w * h[:, None])
         R, v, p = integrate_nav(st.R_WB, st.v_WB, st.p_WB, w, a, h, dR)
         Phi = st.transition(R, v, p, w, a, np.asarray(Fs), h, dR)
-        psd = self.psd[ks_a]
+        psd = step_psd(self.psd[ks_a], self.psd[ks_a + 1], scheme)
         if self.gap_k:
             gap = np.isin(ks_a, list(self.gap_k))
             psd[gap] = bridge_psd(psd[gap])

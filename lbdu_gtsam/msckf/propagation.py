@@ -1,13 +1,14 @@
 """IMU propagation for the error-state MSCKF: navigation mean and error-state transition.
 
 Error state ``[dtheta, dv, dp, db_g, db_a]`` (15) with the local (right) rotation
-error ``R = R^ Exp(dtheta)`` and additive errors elsewhere. Measurements are held
-constant over each step (zero-order hold), as in training's preintegration:
+error ``R = R^ Exp(dtheta)`` and additive errors elsewhere. Each step holds one input
+constant (the step inputs of :mod:`lbdu_gtsam.integration`: midpoint or zero-order
+hold), as training's preintegration does:
 
     R_{k+1} = R_k Exp(w dt),  v_{k+1} = v_k + (R_k a + g) dt,
     p_{k+1} = p_k + v_k dt + 1/2 (R_k a + g) dt^2,
 
-with ``w, a`` the bias-corrected gyro (rad/s) and accel (m/s^2). All functions
+with ``w, a`` the bias-corrected step gyro (rad/s) and accel (m/s^2). All functions
 take a leading batch axis of steps so one camera interval is one numpy call.
 """
 

@@ -43,6 +43,7 @@ from lbdu_gtsam.factors.preintegration import (combined_params, from_gtsam_bias,
                                                to_gtsam_order)
 from lbdu_gtsam.imu_gaps import bridge_psd
 from lbdu_gtsam.imu_model import BoundImuModel, RandomWalkBias
+from lbdu_gtsam.integration import interval_psd
 from lbdu_gtsam.vision.camera import distort
 from lbdu_gtsam.vision.motion import RestOptions, rest_frames
 from lbdu_gtsam.vision.rig import EstimatorCamera
@@ -181,10 +182,12 @@ class ImuLink:
             self.factors = [learned_imu_factor(self.interval, X(i), V(i), X(j), V(j), B(i)),
                             neural_bias_factor(self.interval, B(i), B(j))]
             return
-        psd = model.noise_psd[seg.k]
+        psd = interval_psd(model.noise_psd[seg.samples], model.integration)
         psd[gap] = bridge_psd(psd[gap])
+        scheme = model.integration
         if mode == "native":
-            self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga, params=imu_params())
+            self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga, params=imu_params(),
+                                    integration=scheme)
             walk = gtsam.noiseModel.Diagonal.Variances(
                 to_gtsam_order(model.bias_walk_psd) * seg.duration_s)
             self.factors = [gtsam.ImuFactor(X(i), V(i), X(j), V(j), B(i), self.pim),
@@ -192,7 +195,8 @@ class ImuLink:
                                                             gtsam.imuBias.ConstantBias(), walk)]
         else:
             self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga,
-                                    params=combined_params(model.bias_walk_psd))
+                                    params=combined_params(model.bias_walk_psd),
+                                    integration=scheme)
             self.factors = [gtsam.CombinedImuFactor(X(i), V(i), X(j), V(j), B(i), B(j), self.pim)]
 
     def predict(self, nav_i: gtsam.NavState, b_i: gtsam.imuBias.ConstantBias
@@ -211,9 +215,11 @@ class ImuLink:
         whatever the learned bias dynamics do (the fallback when their rollout is not)."""
         if self.mode != "learned":
             return self.predict(nav_i, b_i)
-        seg = imu_segments(self.model.imu.t_ns, self.t_i_ns, self.t_j_ns)
-        pim = preintegrate(self.model.imu, seg, self.model.noise_psd[seg.k],
-                           bias_hat_ga=from_gtsam_bias(b_i), params=imu_params())
+        m = self.model
+        seg = imu_segments(m.imu.t_ns, self.t_i_ns, self.t_j_ns)
+        pim = preintegrate(m.imu, seg, interval_psd(m.noise_psd[seg.samples], m.integration),
+                           bias_hat_ga=from_gtsam_bias(b_i), params=imu_params(),
+                           integration=m.integration)
         return pim.predict(nav_i, b_i), b_i
 
 
