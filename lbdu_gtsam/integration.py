@@ -7,12 +7,13 @@ body frame at the step's start. This module says which:
 
 - ``zoh`` (the paper's eq. 11): sample ``k``'s. It acts as a half-sample lag
   (2.5 ms at 200 Hz), which the diagnosis reads as a sensor time offset.
-- ``midpoint`` (VINS-Mono, OpenVINS): the mean of the step's two end samples,
-  ``w = (w_k + w_{k+1}) / 2`` and ``a = Exp(w dt / 2) (a_k + a_{k+1}) / 2``: the
-  mean acceleration rotated to the step's middle, so that an integrator holding it
-  in the start frame applies it at mid-step. Both agree with VINS-Mono's
-  ``(R_k a_k + R_{k+1} a_{k+1}) / 2`` to second order in ``dt``; the error of a
-  step is third order in ``dt`` where the zero-order hold's is second order.
+- ``midpoint`` (VINS-Mono's ``midPointIntegration``, OpenVINS): the mean of the
+  step's two end samples, ``w = (w_k + w_{k+1}) / 2`` and
+  ``a = (a_k + Exp(w dt) a_{k+1}) / 2``, the end sample turned into the start frame,
+  so that an integrator holding ``a`` in the start frame applies VINS-Mono's
+  ``(R_k a_k + R_{k+1} a_{k+1}) / 2`` (the trapezoid of the world-frame specific
+  force: exact for gravity seen by a turning body at rest). The error of a step is
+  third order in ``dt`` where the zero-order hold's is second order.
 
 Inputs are bias-corrected per sample (``w~_k - b_g,k``), so a per-sample bias enters
 as the mean of the two corrected samples. A step's white-noise density is the mean
@@ -42,13 +43,13 @@ if TYPE_CHECKING:
 Array = TypeVar("Array", np.ndarray, "torch.Tensor")
 
 
-def _rotate_half(w: Array, a: Array, dt: Array) -> Array:
-    """``Exp(w dt / 2) a`` for (..., 3) ``w``, ``a`` and (...) ``dt``."""
+def _rotate(w: Array, a: Array, dt: Array) -> Array:
+    """``Exp(w dt) a`` for (..., 3) ``w``, ``a`` and (...) ``dt``."""
     if isinstance(w, np.ndarray):
-        return np.einsum("...ij,...j->...i", so3.exp(0.5 * w * dt[..., None]), a)
+        return np.einsum("...ij,...j->...i", so3.exp(w * dt[..., None]), a)
     from lbdu_gtsam import torch_so3
 
-    return (torch_so3.exp(0.5 * w * dt[..., None]) @ a[..., None])[..., 0]
+    return (torch_so3.exp(w * dt[..., None]) @ a[..., None])[..., 0]
 
 
 def step_inputs(w0: Array, a0: Array, w1: Array, a1: Array, dt_s: Array,
@@ -58,7 +59,7 @@ def step_inputs(w0: Array, a0: Array, w1: Array, a1: Array, dt_s: Array,
     if Integration(scheme) is Integration.ZOH:
         return w0, a0
     w = 0.5 * (w0 + w1)
-    return w, _rotate_half(w, 0.5 * (a0 + a1), dt_s)
+    return w, 0.5 * (a0 + _rotate(w, a1, dt_s))
 
 
 def interval_inputs(w: Array, a: Array, dt_s: Array, scheme: Integration

@@ -171,6 +171,7 @@ def read_integration(path: str | Path) -> Integration:
     """The integration scheme a model directory was trained with (``model.integration``
     in ``config.json``); a directory from before the field: 'zoh', as it was trained."""
     cfg = _read_config(Path(path))
+    # The same default as ModelConfig.from_json.
     return Integration.parse(cfg["model"].get("integration", Integration.ZOH),
                              Path(path) / CONFIG, "model.integration")
 

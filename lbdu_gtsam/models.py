@@ -65,8 +65,8 @@ class ModelConfig:
     dtype: str = "float64"
     ode_input: OdeInput = OdeInput.RAW   # module doc; 'raw' reads old configs
     # The integration scheme it was trained with (lbdu_gtsam.integration); a config
-    # from before the field was trained with the zero-order hold, so 'zoh' reads it.
-    integration: Integration = Integration.ZOH
+    # from before the field was trained with the zero-order hold: from_json reads 'zoh'.
+    integration: Integration = Integration.MIDPOINT
 
     def __post_init__(self) -> None:
         # config.json holds the word: it becomes the Enum here (a bad one: DataError).
@@ -88,6 +88,7 @@ class ModelConfig:
     @classmethod
     def from_json(cls, d: dict) -> "ModelConfig":
         d = dict(d)
+        d.setdefault("integration", Integration.ZOH)   # field comment
         d["bias_scale"] = tuple(d["bias_scale"])
         d["rate_scale"] = tuple(d["rate_scale"])
         return cls(**d)

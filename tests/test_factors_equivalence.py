@@ -13,7 +13,7 @@ What "same" means:
 
 Both integration schemes: the native factors are fed each step's input written out
 here with GTSAM's own ``Rot3.Expmap`` (zero-order hold: sample ``k``; midpoint: the
-mean of samples ``k``, ``k+1`` about the bias, the accel rotated by half the step).
+mean of samples ``k``, ``k+1`` about the bias, the accel ``k+1`` turned by the step).
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ def native_pim(seq, iv, b0, combined: bool):
             pim.integrateMeasurement(a[k], g[k], float(dt))
             continue
         w = 0.5 * (g[k] + g[k + 1]) - b0[:3]
-        acc = gtsam.Rot3.Expmap(0.5 * w * dt).matrix() @ (0.5 * (a[k] + a[k + 1]) - b0[3:])
+        acc = 0.5 * (a[k] - b0[3:] + gtsam.Rot3.Expmap(w * dt).matrix() @ (a[k + 1] - b0[3:]))
         pim.integrateMeasurement(acc + b0[3:], w + b0[:3], float(dt))
     return pim
 

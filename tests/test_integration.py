@@ -33,11 +33,11 @@ def test_numpy_and_torch_agree_and_zoh_holds_the_start_sample():
                                    interval_psd(psd, scheme), rtol=1e-15)
     wz, az = interval_inputs(w, a, dt, ZOH)
     assert np.array_equal(wz, w[:, :-1]) and np.array_equal(az, a[:, :-1])
-    # midpoint: the mean gyro, the mean accel turned by half the step; the mean psd
+    # midpoint: the mean gyro, the mean of the accels in the step's start frame; the mean psd
     wm, am = interval_inputs(w, a, dt, MID)
     np.testing.assert_allclose(wm[1, 2], 0.5 * (w[1, 2] + w[1, 3]))
-    R_half = so3.exp(0.5 * wm[1, 2] * dt[1, 2])
-    np.testing.assert_allclose(am[1, 2], R_half @ (0.5 * (a[1, 2] + a[1, 3])), atol=1e-14)
+    R_step = so3.exp(wm[1, 2] * dt[1, 2])
+    np.testing.assert_allclose(am[1, 2], 0.5 * (a[1, 2] + R_step @ a[1, 3]), atol=1e-14)
     np.testing.assert_allclose(interval_psd(psd, MID)[0, 4], 0.5 * (psd[0, 4] + psd[0, 5]))
 
 

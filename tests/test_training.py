@@ -15,6 +15,7 @@ from lbdu_gtsam.training.splits import split
 from lbdu_gtsam.models import ImuModel, ModelConfig
 from lbdu_gtsam.training.data import TrainSeq, initial_bias
 from lbdu_gtsam.model_dir import load_model, read_meta
+from lbdu_gtsam.integration import interval_inputs
 from lbdu_gtsam.training.trainer import (GT_LOG_VAR0, PRESETS, fit_linear, make_chunks, stage_shape,
                                         train)
 
@@ -172,18 +173,21 @@ def test_stage_shapes():
     assert stage_shape("gyro", p) == stage_shape("accel", p) == (16, 160, 100, 1600)
 
 
-def test_fit_linear_recovers_planted_calibration():
-    """GT from true rates and specific forces; the IMU reads ``A^-1 (x - c)``: the
-    Gauss-Newton fit must return ``A, c`` (rotation: nonlinear, accel: exact)."""
+@pytest.mark.parametrize("scheme", ["zoh", "midpoint"])
+def test_fit_linear_recovers_planted_calibration(scheme):
+    """GT from true rates and specific forces integrated by ``scheme``; the IMU reads
+    ``A^-1 (x - c)``: the Gauss-Newton fit under a model of that scheme must return
+    ``A, c`` (rotation: nonlinear, accel: exact), so training integrates by its scheme."""
     n, r = 1201, np.random.default_rng(1)
     dt = 0.005
     tk = np.arange(n) * dt
     w = np.c_[0.8 * np.sin(1.3 * tk), 0.6 * np.cos(0.7 * tk + 1), 0.5 * np.sin(2.1 * tk + 2)]
     a = np.c_[np.sin(0.9 * tk), np.cos(1.7 * tk), 0.5 * np.sin(0.5 * tk)] + [0, 0, 9.81]
     T0 = torch.float64
+    steps = torch.full((n - 1,), dt, dtype=T0)
+    ws, as_ = interval_inputs(torch.as_tensor(w), torch.as_tensor(a), steps, scheme)
     R, v, p = predict(torch.eye(3, dtype=T0), torch.zeros(3, dtype=T0), torch.zeros(3, dtype=T0),
-                      preintegrate(torch.as_tensor(w[:-1]), torch.as_tensor(a[:-1]),
-                                   torch.full((n - 1,), dt, dtype=T0)))
+                      preintegrate(ws, as_, steps))
     A_g = np.eye(3) + 0.01 * r.normal(size=(3, 3))
     c_g = np.array([0.003, -0.02, 0.07])
     A_a = np.eye(3) + 0.02 * r.normal(size=(3, 3))
@@ -192,7 +196,7 @@ def test_fit_linear_recovers_planted_calibration():
     t_ns = (np.arange(n) * 5_000_000).astype(np.int64)
     q = TrainSeq("planted", t_ns, u, np.zeros((n, 12)), np.full(n - 1, dt), R.numpy(),
                  v.numpy(), p.numpy(), "sim", True)
-    model = ImuModel(ModelConfig())
+    model = ImuModel(ModelConfig(integration=scheme))
     fit_linear(model, "gyro", make_chunks([q], 400, 400, T0), 400)
     lin = model.linear
     np.testing.assert_allclose(lin.A_g.detach().numpy(), A_g, atol=1e-7)

@@ -113,7 +113,7 @@ def transition_fej(R_lin: np.ndarray, v_lin: np.ndarray, p_lin: np.ndarray, R_en
         Phi_pth = -[p_end - p_lin - v_lin dt - 1/2 g dt^2]x R_lin.
 
     Where the start is the current estimate these are the exact Jacobians of the
-    zero-order-hold step (``(R a dt)^ R = R a^ dt``). With them the global translation
+    step with its input held (``(R a dt)^ R = R a^ dt``). With them the global translation
     and the yaw about gravity, ``N(x) = [[0, R^T g], [0, -v^ g], [I, -p^ g], 0, 0]``,
     map exactly, ``Phi N(x_lin) = N(x_end)``, whatever the correction between the
     first and the current estimate: these four directions stay unobservable.
