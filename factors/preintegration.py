@@ -105,7 +105,8 @@ def combined_params(bias_walk_psd: np.ndarray,
 def preintegrate(imu: ImuSamples, seg: ImuSegments, psd: np.ndarray, *,
                  bias_ga: np.ndarray | None = None, bias_hat_ga: np.ndarray | None = None,
                  params: gtsam.PreintegrationParams | None = None,
-                 integration: Integration = Integration.MIDPOINT):
+                 integration: Integration = Integration.MIDPOINT,
+                 hold: np.ndarray | None = None):
     """Preintegrate ``seg`` with per-step noise, in one of two ways:
 
     - ``bias_ga`` (n+1,6): a per-sample bias (rows: ``seg.samples``) subtracted from
@@ -120,6 +121,8 @@ def preintegrate(imu: ImuSamples, seg: ImuSegments, psd: np.ndarray, *,
     the samples') are set on the shared params before each step, which is how GTSAM
     propagates a per-step covariance (its params are continuous-time; it divides by
     dt). With :func:`combined_params` the result is a ``PreintegratedCombinedMeasurements``.
+    ``hold`` (n,) bool: steps that hold their start sample whatever the scheme (bridged
+    IMU gaps, :mod:`lbdu_gtsam.imu_gaps`).
     """
     p = imu_params() if params is None else params
     combined = isinstance(p, gtsam.PreintegrationCombinedParams)
@@ -128,7 +131,10 @@ def preintegrate(imu: ImuSamples, seg: ImuSegments, psd: np.ndarray, *,
     b = b_hat if bias_ga is None else np.asarray(bias_ga, dtype=float)
     gyro = imu.gyro_radps[seg.samples] - b[..., :3]
     accel = imu.accel_mps2[seg.samples] - b[..., 3:]
-    gyro, accel = interval_inputs(gyro, accel, seg.dt_s, integration)
+    w, a = interval_inputs(gyro, accel, seg.dt_s, integration)
+    if hold is not None:
+        w, a = np.where(hold[:, None], gyro[:-1], w), np.where(hold[:, None], accel[:-1], a)
+    gyro, accel = w, a
     gyro, accel = gyro + b_hat[:3], accel + b_hat[3:]
     pim = cls(p, to_gtsam_bias(b_hat))
     for n in range(len(seg.k)):

@@ -7,10 +7,12 @@ is 5.000 ms (EuRoC) and 5.037 ms (TUM-VI, median 5.016 ms), 1.004 times the medi
 
 ``--imu-gaps error`` (default) stops with a :class:`~lbdu_gtsam.errors.DataError`
 naming the first gap. ``--imu-gaps bridge`` lets the estimators go on: over a gap
-the mean is carried by the step input of the integration scheme (the mean of the
-samples either side under the midpoint rule, the last sample held under the
-zero-order hold; :mod:`lbdu_gtsam.integration`) and the bias is held, but that input
-says little about the motion over a long interval, so its noise density is replaced by the
+the mean is carried by the last sample held, whatever the integration scheme
+(:mod:`lbdu_gtsam.integration`: the densities below were set for it, and the midpoint
+rule's mean across a gap, with its end sample turned by the mean rate over the whole
+gap, made both estimators diverge on the test below) and the bias is held, but the
+held sample says little about the motion over a long interval, so its noise density
+is replaced by the
 bridge's: an attitude random walk of :data:`BRIDGE_GYRO_PSD` and a velocity
 random walk of :data:`BRIDGE_ACCEL_PSD` (white rate and acceleration errors),
 i.e. after a gap of ``T`` s ``sigma_theta = 0.2 sqrt(T)`` rad and

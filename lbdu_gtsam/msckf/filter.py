@@ -148,16 +148,17 @@ class _Propagator:
         h = np.asarray(hs)
         b0, b1 = np.asarray(bs), np.asarray(bs_next)
         scheme = self.model.integration
-        w, a = step_inputs(self.gyro[ks_a] - b0[:, :3], self.acc[ks_a] - b0[:, 3:],
-                           self.gyro[ks_a + 1] - b1[:, :3], self.acc[ks_a + 1] - b1[:, 3:],
-                           h, scheme)
+        w0, a0 = self.gyro[ks_a] - b0[:, :3], self.acc[ks_a] - b0[:, 3:]
+        w, a = step_inputs(w0, a0, self.gyro[ks_a + 1] - b1[:, :3],
+                           self.acc[ks_a + 1] - b1[:, 3:], h, scheme)
+        psd = step_psd(self.psd[ks_a], self.psd[ks_a + 1], scheme)
+        if self.gap_k:   # a bridged gap holds its first sample (lbdu_gtsam.imu_gaps)
+            gap = np.isin(ks_a, list(self.gap_k))
+            w, a = np.where(gap[:, None], w0, w), np.where(gap[:, None], a0, a)
+            psd[gap] = bridge_psd(self.psd[ks_a[gap]])
         dR = so3.exp(w * h[:, None])
         R, v, p = integrate_nav(st.R_WB, st.v_WB, st.p_WB, w, a, h, dR)
         Phi = st.transition(R, v, p, w, a, np.asarray(Fs), h, dR)
-        psd = step_psd(self.psd[ks_a], self.psd[ks_a + 1], scheme)
-        if self.gap_k:
-            gap = np.isin(ks_a, list(self.gap_k))
-            psd[gap] = bridge_psd(psd[gap])
         Qd = process_noise(R[:-1], psd, self.walk, h)
         st.propagate_cov(Phi, Qd)
         st.R_WB, st.v_WB, st.p_WB, st.b = R[-1], v[-1], p[-1], np.asarray(b, dtype=float)

@@ -183,11 +183,11 @@ class ImuLink:
                             neural_bias_factor(self.interval, B(i), B(j))]
             return
         psd = interval_psd(model.noise_psd[seg.samples], model.integration)
-        psd[gap] = bridge_psd(psd[gap])
+        psd[gap] = bridge_psd(model.noise_psd[seg.k[gap]])   # a gap holds its sample
         scheme = model.integration
         if mode == "native":
             self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga, params=imu_params(),
-                                    integration=scheme)
+                                    integration=scheme, hold=gap)
             walk = gtsam.noiseModel.Diagonal.Variances(
                 to_gtsam_order(model.bias_walk_psd) * seg.duration_s)
             self.factors = [gtsam.ImuFactor(X(i), V(i), X(j), V(j), B(i), self.pim),
@@ -196,7 +196,7 @@ class ImuLink:
         else:
             self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga,
                                     params=combined_params(model.bias_walk_psd),
-                                    integration=scheme)
+                                    integration=scheme, hold=gap)
             self.factors = [gtsam.CombinedImuFactor(X(i), V(i), X(j), V(j), B(i), B(j), self.pim)]
 
     def predict(self, nav_i: gtsam.NavState, b_i: gtsam.imuBias.ConstantBias
