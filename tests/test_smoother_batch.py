@@ -30,12 +30,16 @@ def rms_position_error(seq, t_ns, p_WB) -> float:
 
 @pytest.fixture(scope="module")
 def problem():
-    """15 s with datasheet IMU noise and bias, 1 px tracks, 2 % outliers; GT start."""
+    """15 s with datasheet IMU noise and bias, 1 px tracks, 2 % outliers; GT start.
+    Zero-order hold: the thresholds below were measured with it. With the midpoint rule
+    the same run gives batch 14.2 mm, fixed-lag 16.9, smoothed 15.3 (the batch still
+    best, by 16 % instead of 28 % over the fixed-lag)."""
     seq = simulate(None, "euroc-like", duration_s=15.0, seed=4)
     g = seq.gt.interpolate(np.array([seq.imu.t_ns[0]]))
     x0 = InitialState(int(seq.imu.t_ns[0]), g.R_WB[0], g.v_WB[0], g.p_WB[0],
                       np.r_[g.b_g[0], g.b_a[0]])
-    return EstimationProblem(seq, bind_raw(seq.imu, seq.noise), simulate_tracks(seq, seed=0), x0)
+    return EstimationProblem(seq, bind_raw(seq.imu, seq.noise, "zoh"), simulate_tracks(seq, seed=0),
+                             x0)
 
 
 def test_batch_improves_on_the_fixed_lag_smoother(problem):
