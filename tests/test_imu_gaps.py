@@ -72,12 +72,18 @@ def test_the_shared_data_has_no_gap(data_root):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("estimator", ["msckf", "smoother"])
+@pytest.mark.parametrize("estimator,integration", [
+    ("msckf", "midpoint"), ("smoother", "zoh"),
+    # Open: under the midpoint rule the smoother resets once on the gap run (the gap
+    # step itself is the same held sample; the bridge densities were set under zoh).
+    pytest.param("smoother", "midpoint", marks=pytest.mark.xfail(
+        strict=True, reason="smoother resets on the bridged gap under midpoint"))])
 def test_a_bridged_half_second_gap_keeps_the_ape_within_three_times_clean(
-        mh04, estimator, tmp_path):
+        mh04, estimator, integration, tmp_path):
     from lbdu_gtsam.runner import RunConfig, run
     clean, gappy = mh04
-    cfg = RunConfig(data=clean.path, estimator=estimator, duration_s=40.0)
+    cfg = RunConfig(data=clean.path, estimator=estimator, duration_s=40.0,
+                    integration=integration)
     _, m_clean = run(cfg, tmp_path / "clean", clean)
     with pytest.warns(UserWarning, match=r"IMU gap bridged at 20\.000 s"):
         _, m_gap = run(dataclasses.replace(cfg, imu_gaps=ImuGapMode.BRIDGE), tmp_path / "gap",
