@@ -11,7 +11,7 @@ import torch
 
 from lbdu_gtsam import so3
 from lbdu_gtsam.choices import Integration
-from lbdu_gtsam.integration import interval_inputs, interval_psd, step_inputs
+from lbdu_gtsam.integration import interval_inputs, interval_psd
 from lbdu_gtsam.preintegration import preintegrate
 
 torch.set_num_threads(1)
