@@ -39,7 +39,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import nn
 
-from lbdu_gtsam.choices import OdeInput, RolloutScheme
+from lbdu_gtsam.choices import Integration, OdeInput, RolloutScheme
 from lbdu_gtsam.preintegration import partial_sums
 
 
@@ -64,10 +64,14 @@ class ModelConfig:
     noise_log_psd0: list[float] | None = None
     dtype: str = "float64"
     ode_input: OdeInput = OdeInput.RAW   # module doc; 'raw' reads old configs
+    # The integration scheme it was trained with (lbdu_gtsam.integration); a config
+    # from before the field was trained with the zero-order hold: from_json reads 'zoh'.
+    integration: Integration = Integration.MIDPOINT
 
     def __post_init__(self) -> None:
         # config.json holds the word: it becomes the Enum here (a bad one: DataError).
         self.ode_input = OdeInput.parse(self.ode_input, "model config", "ode_input")
+        self.integration = Integration.parse(self.integration, "model config", "integration")
         if self.noise_log_psd0 is None:
             from lbdu_gtsam.types import EUROC_NOISE, TUMVI_NOISE
 
@@ -84,6 +88,7 @@ class ModelConfig:
     @classmethod
     def from_json(cls, d: dict) -> "ModelConfig":
         d = dict(d)
+        d.setdefault("integration", Integration.ZOH)   # field comment
         d["bias_scale"] = tuple(d["bias_scale"])
         d["rate_scale"] = tuple(d["rate_scale"])
         return cls(**d)

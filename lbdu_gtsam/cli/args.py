@@ -81,3 +81,13 @@ def model_dir(text: str):
         return resolve_model(text)
     except DataError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_integration(p: argparse.ArgumentParser) -> None:
+    """``--integration``: the IMU integration scheme (:mod:`lbdu_gtsam.integration`)."""
+    from lbdu_gtsam.choices import Integration
+
+    p.add_argument("--integration", default=None, choices=Integration.values(),
+                   help="how consecutive IMU samples are integrated: midpoint rule or the "
+                        "paper's zero-order hold (eq. 11); default: the --model's recorded "
+                        "scheme (zoh for a model from before the record), else midpoint")
