@@ -17,7 +17,7 @@ from lbdu_gtsam.training.data import TrainSeq, initial_bias
 from lbdu_gtsam.model_dir import load_model, read_meta
 from lbdu_gtsam.integration import interval_inputs
 from lbdu_gtsam.training.trainer import (GT_LOG_VAR0, PRESETS, fit_linear, make_chunks, stage_shape,
-                                        train)
+                                        step_inputs, train)
 
 torch.set_num_threads(1)
 T = torch.float64
@@ -245,6 +245,7 @@ def _best_constant(model, stage, ch, n, c):
     def cost(cc):
         w = ch.u[..., :3] @ lin.A_g.T + (cc if stage == "gyro" else lin.c_g)
         a = ch.u[..., 3:] @ lin.A_a.T + (cc if stage == "accel" else lin.c_a)
+        w, a = step_inputs(torch.cat([w, a], -1), ch.dt, model.cfg.integration)
         e_R, e_v, e_p, _ = losses.window_residuals(w, a, ch.dt, ch.R, ch.v, ch.p, n)
         e = e_R if stage == "gyro" else torch.cat([e_v, e_p], -1)
         return float((e.pow(2).sum((1, 2)) * ch.valid).sum())
@@ -259,12 +260,14 @@ def test_fit_linear_with_segment_bias_recovers_the_gyro_calibration_a_plain_fit_
     bias that steps by 2-7e-2 rad/s from segment to segment while the mean rate changes:
     least squares with one constant offset takes the steps as scale and misalignment
     (errors of 3e-2), the fit with one offset per segment returns ``A_g`` and each
-    segment's offset; ``c_g`` is the best single constant with that ``A_g``."""
+    segment's offset; ``c_g`` is the best single constant with that ``A_g``. The data are
+    integrated with the zero-order hold, so the fit is exact under that scheme (under
+    the midpoint rule a step across a bias step mixes two offsets)."""
     A_g = np.array([[1.004, -0.003, 0.002], [0.003, 0.995, -0.005], [-0.002, 0.005, 1.01]])
     c_g = np.array([[0.01, -0.02, 0.03], [-0.02, 0.01, -0.03], [0.015, 0.02, 0.04]])
     q, w, _ = _planted_bias_steps(A_g, c_g, np.eye(3), np.zeros((3, 3)))
     assert np.abs(_plain_fit(w[:-1], q.u[:-1, :3]) - A_g).max() > 2e-2
-    model = ImuModel(ModelConfig())
+    model = ImuModel(ModelConfig(integration="zoh"))  # the data's scheme
     ch = make_chunks([q], 100, 100, T)
     fit = fit_linear(model, "gyro", ch, 100, segment_s=SEG_S)
     np.testing.assert_allclose(model.linear.A_g.detach().numpy(), A_g, rtol=0, atol=1e-9)
@@ -285,7 +288,7 @@ def test_fit_linear_with_segment_bias_recovers_the_accel_calibration_a_plain_fit
     assert np.abs(_plain_fit(a[:-1], q.u[:-1, 3:]) - A_a).max() > 5e-2
     gap = slice(SEG_N + 5, 2 * SEG_N - 5)
     q.R_WB[gap], q.v_WB[gap], q.p_WB[gap] = np.nan, np.nan, np.nan
-    model = ImuModel(ModelConfig())
+    model = ImuModel(ModelConfig(integration="zoh"))  # the data's scheme
     with torch.no_grad():
         model.linear.c_g.copy_(torch.as_tensor(c_g[0]))
     ch = make_chunks([q], 160, 16, T)

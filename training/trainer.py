@@ -400,7 +400,10 @@ def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
         w = u[..., :3] @ lin.A_g.T + lin.c_g
         a = u[..., 3:] @ lin.A_a.T + lin.c_a
         corr = u[..., :3] if stage == "gyro" else u[..., 3:]
-        offset = c_win.view(len(idx), W, 1, 3).expand(-1, -1, n, -1).reshape(corr.shape)
+        offset = c_win.view(len(idx), W, 1, 3).expand(-1, -1, n, -1).reshape(len(idx), W * n, 3)
+        # The chunk's closing sample (the midpoint rule's last step reads it) takes the
+        # last window's offset; a step across a segment boundary averages two offsets.
+        offset = torch.cat([offset, offset[:, -1:].expand(-1, corr.shape[1] - W * n, -1)], 1)
         fit = corr @ a_flat.view(3, 3).T + offset
         w, a = (fit, a) if stage == "gyro" else (w, fit)
         w, a = step_inputs(torch.cat([w, a], -1), ch.dt[idx], model.cfg.integration)
