@@ -17,7 +17,10 @@ causal spline slopes ``u'`` (:func:`lbdu_gtsam.spline.knot_slopes`), stacked as
   a Conv1d, two GRU layers and decoders ``D_g``, ``D_a``; output
   ``log psd_k`` (6,) of the continuous-time densities squared, as an offset from
   ``log(datasheet density^2)``; the decoders' last layers start at zero, so the
-  untrained model is the fixed-noise model.
+  untrained model is the fixed-noise model. With ``noise_stride`` s > 1 the net runs
+  at every s-th sample of a sequence (k = 0, s, 2s, ...) and sample ``k`` takes the
+  densities of its anchor ``k - k mod s``, which is still causal; training and the
+  estimators' binding use the same anchors.
 - :class:`LinearCalib`: ``w = A_g w~ + c_g``, ``a = A_a a~ + c_a`` (the paper's
   "Linear" baseline).
 
@@ -59,6 +62,9 @@ class ModelConfig:
     rate_scale: tuple[float, float] = (1e-5, 1e-4)
     noise_window: int = 16               # samples seen by the uncertainty encoder
     noise_hidden: int = 32
+    # The encoder runs at samples k = 0, s, 2s, ... and its densities are held until the
+    # next one (causal); 1: every sample (the paper, and every directory saved without it).
+    noise_stride: int = 1
     # log of the datasheet densities squared, gyro x3 then accel x3; None: those of
     # ``dataset`` (euroc, tumvi), so the default untrained model is the fixed-noise one.
     noise_log_psd0: list[float] | None = None
@@ -250,6 +256,7 @@ class UncertaintyNet(nn.Module):
         super().__init__()
         h = cfg.noise_hidden
         self.window = cfg.noise_window
+        self.stride = cfg.noise_stride
         self.conv = nn.Conv1d(6, h, kernel_size=3)
         self.gru = nn.GRU(h, h, num_layers=2, batch_first=True)
         self.d_g = nn.Sequential(nn.Linear(h, h), nn.Tanh(), nn.Linear(h, 3))
@@ -282,10 +289,15 @@ class UncertaintyNet(nn.Module):
                + torch.arange(self.window, device=u.device)).clamp_min(0)
         return u[idx]
 
+    def anchors(self, k: torch.Tensor) -> torch.Tensor:
+        """The sample whose window gives sample ``k``'s densities: ``k - k mod stride``."""
+        return k - k % self.stride
+
     def forward(self, u: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
         """``log psd`` (N, 6) at every sample of one sequence ``u`` (N, 6)."""
-        k = torch.arange(u.shape[0], device=u.device)
-        return torch.cat([self.encode(self.windows(u, kk)) for kk in k.split(chunk)], 0)
+        k = torch.arange(0, u.shape[0], self.stride, device=u.device)
+        out = torch.cat([self.encode(self.windows(u, kk)) for kk in k.split(chunk)], 0)
+        return out.repeat_interleave(self.stride, 0)[:u.shape[0]]
 
 
 def _call_in(module: nn.Module, dtype: torch.dtype, *args: torch.Tensor):

@@ -48,7 +48,8 @@ from lbdu_gtsam.model_dir import save_model
 from lbdu_gtsam.choices import RolloutScheme
 from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels
 from lbdu_gtsam.types import ImuNoise
-from lbdu_gtsam.training import horizons, losses
+from lbdu_gtsam.training import horizons, losses, noise_maps
+from lbdu_gtsam.training.noise_maps import NoiseMaps
 from lbdu_gtsam.training.data import TrainSeq, initial_bias, input_stats
 
 STAGES = ("gyro", "accel", "noise")
@@ -75,6 +76,7 @@ class Preset:
     gyro_window: int      # N, stage 1 (samples)
     gyro_batch: int       # windows per step, stage 1
     rate_scale: tuple[float, float]  # ModelConfig.rate_scale: rad/s^2, m/s^3 per unit MLP output
+    noise_stride: int = 1  # ModelConfig.noise_stride: samples between uncertainty-net runs
 
 
 RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
@@ -108,6 +110,9 @@ class TrainKernels:
     rollout_scheme: RolloutScheme = RolloutScheme.PICARD
     net_dtype: str | None = "float32"  # the networks' arithmetic (None: the model's dtype)
     scan: bool = True                  # preintegration by prefix products
+    # Stage 3 from per-window residuals and variance maps built once per stage
+    # (:mod:`~lbdu_gtsam.training.noise_maps`), when they fit in MAX_MAP_BYTES.
+    noise_maps: bool = True
 
     @property
     def rollout(self) -> RolloutKernels:
@@ -118,7 +123,11 @@ class TrainKernels:
         return self.rollout.torch_net_dtype
 
 
-REFERENCE_KERNELS = TrainKernels(RolloutScheme.SEQUENTIAL, net_dtype=None, scan=False)
+REFERENCE_KERNELS = TrainKernels(RolloutScheme.SEQUENTIAL, net_dtype=None, scan=False,
+                                 noise_maps=False)
+# The maps hold (n_blocks * 6 + 9) float32 columns per sample and variance: 120 MB for
+# EuRoC's train split at noise_stride 8, 0.8 GB at stride 1 (then the direct path).
+MAX_MAP_BYTES = 256 * 2 ** 20
 
 
 @dataclass
@@ -200,6 +209,7 @@ def new_model(seqs: list[TrainSeq], preset: Preset, noise: ImuNoise, dataset: st
     lp = np.log(np.r_[np.full(3, noise.gyro_noise ** 2), np.full(3, noise.accel_noise ** 2)])
     cfg = ModelConfig(dataset=dataset, width=preset.width, in_mean=mean, in_std=std,
                       rate_scale=preset.rate_scale, noise_window=16, noise_hidden=preset.noise_hidden,
+                      noise_stride=preset.noise_stride,
                       noise_log_psd0=lp.tolist(), dtype=preset.dtype, ode_input=ode_input)
     return ImuModel(cfg)
 
@@ -231,12 +241,19 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
                 b_start: torch.Tensor, seqs_u: list[torch.Tensor],
                 gt_log_var: torch.Tensor | None = None,
                 b_frozen: torch.Tensor | None = None,
-                kernels: TrainKernels = TrainKernels()) -> dict[str, torch.Tensor]:
+                kernels: TrainKernels = TrainKernels(),
+                maps: NoiseMaps | None = None) -> dict[str, torch.Tensor]:
     """Loss of one batch of chunks ``idx``: 'ode' (stages 1-2) or 'noise' (GT floor
     ``gt_log_var`` (9,), default :data:`GT_LOG_VAR0`). ``b_frozen``: the batch's rows of
-    :func:`frozen_bias` (rolled here when None)."""
+    :func:`frozen_bias` (rolled here when None); ``maps``: stage 3's of all chunks
+    (:func:`stage_maps`), else the NLL is propagated here."""
     n = stage_shape(stage, preset)[0]
     u, dt = ch.u[idx], ch.dt[idx]
+    if maps is not None:
+        log_psd = noise_log_psd(model, seqs_u, ch.seq[idx.numpy()], maps.anchors[idx],
+                                kernels.torch_net_dtype)
+        lv = torch.tensor(GT_LOG_VAR0, dtype=u.dtype) if gt_log_var is None else gt_log_var
+        return {"noise": noise_maps.nll(maps, idx, log_psd, lv, ch.valid[idx])}
     m = model.ode_measurements(u).detach()  # what the bias is subtracted from
     W = u.shape[1] // n
     valid = ch.valid.view(-1, W)[idx].reshape(-1)
@@ -285,15 +302,38 @@ def _noise_loss(model: ImuModel, ch: Chunks, idx: torch.Tensor, corrected: torch
         gt_log_var = torch.tensor(GT_LOG_VAR0, dtype=corrected.dtype)
     L = corrected.shape[1]
     k = torch.as_tensor(ch.k0[idx.numpy()])[:, None] + torch.arange(L)
-    wins = torch.stack([model.noise.windows(seqs_u[j], kk)
-                        for j, kk in zip(ch.seq[idx.numpy()], k)])
-    log_psd = model.noise.encode(wins.reshape(-1, *wins.shape[2:]),
-                                 kernels.torch_net_dtype).view(*corrected.shape[:2], 6)
+    log_psd = noise_log_psd(model, seqs_u, ch.seq[idx.numpy()], k, kernels.torch_net_dtype)
     e_R, e_v, e_p, var = losses.window_residuals(corrected[..., :3], corrected[..., 3:],
                                                  ch.dt[idx], ch.R[idx], ch.v[idx], ch.p[idx], n,
                                                  losses.decoupled_psd(torch.exp(log_psd)),
                                                  gt_log_var, kernels.scan)
     return losses.masked_mean(losses.decoupled_nll_loss(e_R, e_v, e_p, var), valid)
+
+
+def stage_maps(model: ImuModel, ch: Chunks, b_frozen: torch.Tensor,
+               kernels: TrainKernels = TrainKernels()) -> NoiseMaps | None:
+    """Stage 3's :class:`NoiseMaps` of every chunk, or None (the direct path) when
+    ``kernels`` say so or they would exceed :data:`MAX_MAP_BYTES`."""
+    C, L = ch.u.shape[:2]
+    n_blocks = noise_maps.block_anchors(model.noise, ch.k0, L)[0].shape[1]
+    if not kernels.noise_maps or noise_maps.map_bytes(C, L, n_blocks) > MAX_MAP_BYTES:
+        return None
+    with torch.no_grad():
+        corrected = model.ode_measurements(ch.u) - b_frozen
+    return noise_maps.build_maps(model.noise, ch.k0, corrected, ch.dt, ch.R, ch.v, ch.p)
+
+
+def noise_log_psd(model: ImuModel, seqs_u: list[torch.Tensor], seq: np.ndarray, k: torch.Tensor,
+                  net_dtype: torch.dtype | None = None) -> torch.Tensor:
+    """``log psd`` (B, L, 6) at samples ``k`` (B, L) of sequences ``seq`` (B,): the window
+    of each distinct (sequence, anchor) pair (``UncertaintyNet.anchors``) encoded once
+    and gathered, as ``UncertaintyNet.forward`` evaluates a whole sequence."""
+    n_max = max(len(u) for u in seqs_u)
+    key = torch.as_tensor(seq)[:, None] * n_max + model.noise.anchors(k)
+    uniq, inv = torch.unique(key, return_inverse=True)   # sorted: grouped by sequence
+    j, a = uniq // n_max, uniq % n_max
+    wins = torch.cat([model.noise.windows(seqs_u[int(q)], a[j == q]) for q in torch.unique(j)])
+    return model.noise.encode(wins, net_dtype)[inv]
 
 
 def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
@@ -435,13 +475,14 @@ def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
                                       dtype=model.cfg.torch_dtype)
             if first:
                 b_frozen = frozen_bias(model, stage, ch.s, ch.dt, b_start, REROLL_KERNELS)
-        _epoch(r, si, stage, epoch, ch, opts, b_start, b_frozen)
+                maps = stage_maps(model, ch, b_frozen) if stage == "noise" else None
+        _epoch(r, si, stage, epoch, ch, opts, b_start, b_frozen, maps)
     return True
 
 
 def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
            opts: dict[str, torch.optim.Optimizer], b_start: torch.Tensor,
-           b_frozen: torch.Tensor) -> None:
+           b_frozen: torch.Tensor, maps: NoiseMaps | None = None) -> None:
     """One pass over the stage's chunks in a shuffle seeded by (seed, stage, epoch);
     records the mean losses and writes the checkpoint."""
     from tqdm import tqdm
@@ -456,7 +497,7 @@ def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
                        unit="batch", disable=not r.progress)
     for idx in bar:
         ls = _stage_step(r.model, stage, r.preset, ch, idx, b_start[idx], r.seqs_u, r.gt_log_var,
-                         b_frozen[idx])
+                         b_frozen[idx], maps=maps)
         for k, o in opts.items():
             o.zero_grad()
             ls[k].backward()
