@@ -150,3 +150,30 @@ def test_bad_model_dir_is_data_error(tmp_path):
     (tmp_path / "ok/config.json").write_text(json.dumps(cfg))
     with pytest.raises(DataError, match="do not match"):
         load_model(tmp_path / "ok")
+
+
+def test_noise_stride_holds_the_causal_densities_of_each_anchor(tmp_path):
+    """``noise_stride`` s: sample k takes the every-sample net's output at k - k mod s;
+    causal; a directory saved before the option loads as every sample."""
+    from lbdu_gtsam.imu_model import learned_noise_psd
+
+    every, imu = _model(trained=True), _imu()
+    u = torch.as_tensor(np.c_[imu.gyro_radps, imu.accel_mps2])
+    held = ImuModel(ModelConfig(**{**every.cfg.to_json(), "noise_stride": 5}))
+    held.load_state_dict(every.state_dict())
+    with torch.no_grad():
+        out, ref = held.noise(u), every.noise(u)
+    k = torch.arange(len(u))
+    torch.testing.assert_close(out, ref[k - k % 5], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(learned_noise_psd(held, imu), np.exp(out.numpy()), rtol=1e-12)
+    u2 = u.clone()
+    u2[52:] += 1.0
+    with torch.no_grad():
+        assert torch.equal(held.noise(u2)[:52], out[:52])
+    save_model(every, tmp_path / "old")
+    doc = json.loads((tmp_path / "old/config.json").read_text())
+    doc["model"].pop("noise_stride")
+    (tmp_path / "old/config.json").write_text(json.dumps(doc))
+    old = load_model(tmp_path / "old")
+    assert old.cfg.noise_stride == 1
+    np.testing.assert_array_equal(learned_noise_psd(old, imu), learned_noise_psd(every, imu))

@@ -160,3 +160,60 @@ def test_default_kernels_give_the_reference_loss_and_gradient(stage):
     assert abs(fast - ref) <= 1e-5 * abs(ref)
     for x, y in zip(g, g_ref):
         assert float((x - y).norm()) <= 1e-4 * float(y.norm())
+
+
+def _stage3(stride: int):
+    """A stage-3 setup on the synthetic sequence with a non-trivial uncertainty net."""
+    q = _train_seq()
+    pre = replace(trainer.PRESETS["cpu-quick"], noise_stride=stride)
+    model = trainer.new_model([q], pre, EUROC_NOISE, "sim", "raw")
+    torch.manual_seed(2)
+    with torch.no_grad():
+        for p in model.noise.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    n, L, _, _ = trainer.stage_shape("noise", pre)
+    ch = trainer.make_chunks([q], L, n, T)
+    (traj,) = trainer.rolled_bias(model, [q])
+    b_start = torch.as_tensor(traj[ch.k0])
+    return q, pre, model, ch, b_start, trainer.frozen_bias(model, "noise", ch.s, ch.dt, b_start)
+
+
+@pytest.mark.parametrize("stride", [1, 3, 8])
+def test_noise_maps_give_the_propagated_nll_and_gradient(stride):
+    """The per-stage maps (residuals, variances linear in the densities) against the NLL
+    propagated with gradient each step; stride 3 leaves chunks with ragged last blocks."""
+    from lbdu_gtsam.training import noise_maps
+
+    q, pre, model, ch, b_start, frozen = _stage3(stride)
+    idx, seqs_u = torch.arange(len(ch.seq)), [torch.as_tensor(q.u)]
+    params = list(model.noise.parameters())
+    lv = torch.tensor(trainer.GT_LOG_VAR0, dtype=T) + torch.linspace(-1, 1, 9, dtype=T)
+    lv.requires_grad_(True)
+    kernels = trainer.TrainKernels(net_dtype=None)
+
+    def loss_and_grad(maps):
+        loss = trainer._stage_step(model, "noise", pre, ch, idx, b_start, seqs_u, lv, frozen,
+                                   kernels, maps)["noise"]
+        return float(loss.detach()), torch.autograd.grad(loss, [*params, lv])
+    ref, g_ref = loss_and_grad(None)
+    corrected = model.ode_measurements(ch.u) - frozen
+    for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 1e-6)):
+        maps = noise_maps.build_maps(model.noise, ch.k0, corrected, ch.dt, ch.R, ch.v, ch.p,
+                                     dtype, group=5)
+        got, g = loss_and_grad(maps)
+        assert abs(got - ref) <= tol * abs(ref)
+        for x, y in zip(g, g_ref):
+            assert float((x - y).norm()) <= 10 * tol * float(y.norm())
+
+
+def test_training_sees_the_densities_the_estimators_bind():
+    """Stage 3's gathered anchors equal the whole-sequence evaluation that
+    ``learned_noise_psd`` binds, at every sample of every chunk."""
+    q, _, model, ch, _, _ = _stage3(3)
+    u = torch.as_tensor(q.u)
+    k = torch.as_tensor(ch.k0)[:, None] + torch.arange(ch.u.shape[1])
+    with torch.no_grad():
+        got = trainer.noise_log_psd(model, [u], ch.seq, k)
+        whole = model.noise(u)
+    torch.testing.assert_close(got, whole[k], rtol=0, atol=1e-12)
+    assert float((whole[1:] - whole[:-1]).abs().max()) > 1e-3  # the net is not constant

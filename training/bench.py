@@ -4,9 +4,13 @@ sample-by-sample float64 reference, on the same EuRoC train-split windows, in on
 For each stage the same batches of chunks go through ``steps`` Adam steps twice,
 from the same weights: with :data:`~lbdu_gtsam.training.trainer.REFERENCE_KERNELS`
 (the path training used before the batched kernels) and with the default
-:class:`~lbdu_gtsam.training.trainer.TrainKernels`. It prints samples per second by
-the wall clock and per CPU-second (per core), their ratio, and the relative
-difference of the loss after the last step. Then the default kernels once per
+:class:`~lbdu_gtsam.training.trainer.TrainKernels`. Stage 3's reference is also the
+model form before ``noise_stride`` (the uncertainty net at every sample), so its
+loss difference is that of the model change too; stage 3 runs at least one epoch of
+steps, for the held densities to move away from the untrained (constant) net.
+It prints samples per second by the wall clock and per CPU-second (per core), their
+ratio, the relative difference of the loss after the last step, and the ratios
+weighted by the steps the preset takes in each stage on these windows. Then the default kernels once per
 torch thread count, alone and beside one competing CPU-bound process, which is how
 the thread default of every command was chosen
 (:data:`lbdu_gtsam.threads.DEFAULT_THREADS`).
@@ -40,6 +44,8 @@ class StageTiming:
     wall_s: float     # per step
     cpu_s: float      # per step, all threads of this process
     loss: float       # after the last step
+    train_steps: int  # steps the preset takes in this stage on these windows
+    load: float       # 1-min load average after the row
 
     @property
     def samples_per_s(self) -> float:
@@ -96,9 +102,20 @@ def _reference_rolled_bias(model, seqs: list) -> list[np.ndarray]:
         initial_bias(ode_measurements(model, q.imu), q.dataset)) for q in seqs]
 
 
+def reference_form(model):
+    """A copy of ``model`` as the uncertainty net was before ``noise_stride``: every sample."""
+    import dataclasses
+
+    ref = copy.deepcopy(model)
+    ref.cfg = dataclasses.replace(ref.cfg, noise_stride=1)
+    ref.noise.stride = 1
+    return ref
+
+
 def _epoch_start(model, seqs: list, stage: str, ch, reference: bool, preset):
     """What training computes before an epoch's steps, and its wall and CPU seconds per
-    epoch: the re-rolled start biases and the frozen halves of every chunk.
+    epoch: the re-rolled start biases, the frozen halves of every chunk and (stage 3,
+    default kernels) the NLL's maps.
 
     The reference re-rolled both halves by the numpy loop every epoch (stage 3: once)
     and the frozen halves in every step. The default rolls all halves and the frozen
@@ -114,41 +131,46 @@ def _epoch_start(model, seqs: list, stage: str, ch, reference: bool, preset):
                               dtype=model.cfg.torch_dtype)
     b_frozen = None if reference else trainer.frozen_bias(model, stage, ch.s, ch.dt, b_start,
                                                           trainer.REROLL_KERNELS)
+    maps = None if reference or stage != "noise" else trainer.stage_maps(model, ch, b_frozen)
     w_stage, c_stage = time.perf_counter() - w0, time.process_time() - c0
     if reference and stage != "noise":
-        return b_start, b_frozen, w_stage, c_stage
+        return b_start, b_frozen, maps, w_stage, c_stage
     w_epoch = c_epoch = 0.0
     if stage != "noise":
         w0, c0 = time.perf_counter(), time.process_time()
         trainer.rolled_bias(model, seqs, (trainer.TRAINED_HALF[stage],), traj)
         w_epoch, c_epoch = time.perf_counter() - w0, time.process_time() - c0
-    return b_start, b_frozen, w_epoch + w_stage / epochs, c_epoch + c_stage / epochs
+    return b_start, b_frozen, maps, w_epoch + w_stage / epochs, c_epoch + c_stage / epochs
 
 
 def time_stage(model, seqs: list, stage: str, preset, kernels, steps: int
-               ) -> tuple[int, float, float, float]:
-    """``steps`` Adam steps of ``stage`` on a copy of ``model``, first batches of a
-    fixed shuffle: (samples per step, wall s per step, CPU s per step, last loss). The
-    step times include the epoch's start (:func:`_epoch_start`) spread over its steps."""
+               ) -> tuple[int, float, float, float, int]:
+    """``steps`` Adam steps of ``stage`` on a copy of ``model``, batches of fixed
+    shuffles (one per epoch): (samples per step, wall s per step, CPU s per step, last
+    loss, the stage's steps in training). The step times include the epoch's start
+    (:func:`_epoch_start`) spread over its steps."""
     import torch
 
     from lbdu_gtsam.training import trainer
 
     model = copy.deepcopy(model)
     dtype = model.cfg.torch_dtype
-    n, L, per, _ = trainer.stage_shape(stage, preset)
+    n, L, per, epochs = trainer.stage_shape(stage, preset)
     ch = trainer.make_chunks(seqs, L, n, dtype)
-    b_start, b_frozen, w_epoch, c_epoch = _epoch_start(
+    b_start, b_frozen, maps, w_epoch, c_epoch = _epoch_start(
         model, seqs, stage, ch, kernels == trainer.REFERENCE_KERNELS, preset)
-    batches = torch.randperm(len(ch.seq), generator=torch.Generator().manual_seed(0)).split(per)
-    t_wall, t_cpu = w_epoch / len(batches) * steps, c_epoch / len(batches) * steps
+    n_batches = -(-len(ch.seq) // per)
+    steps = max(steps, n_batches) if stage == "noise" else steps  # module doc
+    t_wall, t_cpu = w_epoch / n_batches * steps, c_epoch / n_batches * steps
+    batches = [b for e in range(steps // n_batches + 1) for b in torch.randperm(
+        len(ch.seq), generator=torch.Generator().manual_seed(e)).split(per)]
     seqs_u = [torch.as_tensor(q.u, dtype=dtype) for q in seqs]
     opts = trainer._optimizers(model, stage, preset)
-    for i, idx in enumerate([batches[i % len(batches)] for i in range(steps + 1)]):
+    for i, idx in enumerate(batches[:steps + 1]):
         w0, c0 = time.perf_counter(), time.process_time()
         ls = trainer._stage_step(model, stage, preset, ch, idx, b_start[idx], seqs_u,
                                  b_frozen=None if b_frozen is None else b_frozen[idx],
-                                 kernels=kernels)
+                                 kernels=kernels, maps=maps)
         for k, o in opts.items():
             o.zero_grad()
             ls[k].backward()
@@ -157,7 +179,7 @@ def time_stage(model, seqs: list, stage: str, preset, kernels, steps: int
             t_wall += time.perf_counter() - w0
             t_cpu += time.process_time() - c0
     loss = float(next(iter(ls.values())).detach())
-    return per * L, t_wall / steps, t_cpu / steps, loss
+    return per * L, t_wall / steps, t_cpu / steps, loss, n_batches * epochs
 
 
 def measure(seqs: list, preset, model, steps: int, threads: list[int]) -> list[StageTiming]:
@@ -166,11 +188,14 @@ def measure(seqs: list, preset, model, steps: int, threads: list[int]) -> list[S
     from lbdu_gtsam.training import trainer
 
     rows = []
+    reference = reference_form(model)
 
     def run(stage, name, kernels, n_threads, competitor):
         torch.set_num_threads(n_threads)
+        m = reference if name == "reference" else model
         rows.append(StageTiming(stage, name, n_threads, competitor,
-                                *time_stage(model, seqs, stage, preset, kernels, steps)))
+                                *time_stage(m, seqs, stage, preset, kernels, steps),
+                                os.getloadavg()[0]))
     for stage in trainer.STAGES:
         run(stage, "reference", trainer.REFERENCE_KERNELS, 1, False)
         run(stage, "default", trainer.TrainKernels(), 1, False)
@@ -193,17 +218,36 @@ def measure(seqs: list, preset, model, steps: int, threads: list[int]) -> list[S
     return rows
 
 
+def weighted(rows: list[StageTiming], ref: dict[str, StageTiming]) -> tuple[float, float]:
+    """Ratios (by wall, by CPU) of the reference's time for all stages' training steps
+    to that of ``rows`` (one per stage), each stage weighted by its steps."""
+    def total(rs, attr):
+        return sum(r.train_steps * getattr(r, attr) for r in rs)
+    base = [ref[r.stage] for r in rows]
+    return total(base, "wall_s") / total(rows, "wall_s"), total(base, "cpu_s") / total(rows, "cpu_s")
+
+
 def _print(rows: list[StageTiming], header: str) -> None:
     print(header)
     print(f"{'stage':6} {'kernels':10} {'thr':>3} {'compete':>7} {'samples/s':>10} "
-          f"{'per CPU-s':>10} {'x ref wall':>10} {'x ref CPU':>9} {'loss rel diff':>13}")
+          f"{'per CPU-s':>10} {'x ref wall':>10} {'x ref CPU':>9} {'loss rel diff':>13} "
+          f"{'load':>5}")
     ref = {r.stage: r for r in rows if r.kernels == "reference"}
+    groups: dict[tuple, list[StageTiming]] = {}
     for r in rows:
         b = ref[r.stage]
+        groups.setdefault((r.kernels, r.threads, r.competitor), []).append(r)
         print(f"{r.stage:6} {r.kernels:10} {r.threads:3d} {'yes' if r.competitor else 'no':>7} "
               f"{r.samples_per_s:10.0f} {r.samples_per_cpu_s:10.0f} "
               f"{b.wall_s / r.wall_s:10.2f} {b.cpu_s / r.cpu_s:9.2f} "
-              f"{abs(r.loss - b.loss) / abs(b.loss):13.2e}")
+              f"{abs(r.loss - b.loss) / abs(b.loss):13.2e} {r.load:5.1f}")
+    steps = ", ".join(f"{r.stage} {r.train_steps}" for r in rows if r.kernels == "reference")
+    print(f"weighted by the steps of training ({steps}):")
+    for (kernels, threads, competitor), rs in groups.items():
+        if kernels != "reference":
+            wall, cpu = weighted(rs, ref)
+            print(f"  {kernels} {threads} thread(s){', competitor' if competitor else ''}: "
+                  f"x ref wall {wall:.2f}, x ref CPU {cpu:.2f}")
 
 
 def bench_train(args: argparse.Namespace) -> int:
@@ -212,13 +256,14 @@ def bench_train(args: argparse.Namespace) -> int:
     preset = trainer.PRESETS[args.preset]
     seqs = _train_split(args)
     model = _model(seqs, preset, args.model)
+    load0 = os.getloadavg()[0]
     rows = measure(seqs, preset, model, args.steps, [1, 2])
     if args.json:
         print(json.dumps([{**r.__dict__, "samples_per_s": r.samples_per_s,
                            "samples_per_cpu_s": r.samples_per_cpu_s} for r in rows], indent=2))
         return 0
-    load = os.getloadavg()[0]
-    _print(rows, f"preset {args.preset} (width {preset.width}), EuRoC train split "
-           f"({', '.join(q.name for q in seqs)}), {args.steps} steps per row, "
-           f"load average {load:.1f} on {os.cpu_count()} cores")
+    _print(rows, f"preset {args.preset} (width {preset.width}, noise_stride "
+           f"{model.cfg.noise_stride}), EuRoC train split ({', '.join(q.name for q in seqs)}), "
+           f"{args.steps} steps per row (stage 3: at least one epoch), load average "
+           f"{load0:.1f} -> {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     return 0

@@ -21,7 +21,6 @@ linear in ``theta``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
