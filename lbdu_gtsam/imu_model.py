@@ -207,7 +207,8 @@ def ode_measurements(model: "ImuModel", imu: ImuSamples) -> ImuSamples:
 
 
 def learned_noise_psd(model: "ImuModel", imu: ImuSamples) -> np.ndarray:
-    """(N, 6) per-sample densities squared from the uncertainty net, run once."""
+    """(N, 6) per-sample densities squared from the uncertainty net, run once (at every
+    ``noise_stride``-th sample, held in between, as training evaluates it)."""
     import torch
 
     dtype = model.cfg.torch_dtype

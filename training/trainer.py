@@ -27,7 +27,10 @@ Stage 3 fits the uncertainty net with the decoupled NLL and a learned
 ground-truth noise floor (deviations from the paper, :mod:`lbdu_gtsam.training.losses`).
 The floor is a training-only parameter: it lives in the checkpoint and in the
 model directory's ``meta.gt_noise_sigma``, never in the IMU model the estimators
-bind. The bias is frozen in stage 3, so its rollout is computed once there.
+bind. The bias is frozen in stage 3, so its rollout is computed once there, and
+so are the window residuals and the linear maps from the densities to the NLL's
+variances (:mod:`~lbdu_gtsam.training.noise_maps`); each step then runs the
+uncertainty net at the anchors of ``noise_stride`` and one small product.
 
 Resume is exact: shuffles come from a generator seeded by (seed, stage, epoch),
 and the checkpoint after every epoch holds the model, the optimizer state and
@@ -93,11 +96,14 @@ PRESETS = {
                     gyro_window=16, gyro_batch=1000, rate_scale=RATE_SCALE),
     # Smaller batches for more steps per epoch; 5 s stage-1 windows (module doc); a
     # larger stage-3 rate because the log-densities move by units from the datasheet,
-    # and 15 stage-3 epochs (~35 steps each on EuRoC: 5 had not converged).
+    # and 15 stage-3 epochs (~35 steps each on EuRoC: 5 had not converged). The
+    # uncertainty net at every 8th sample: its stage-3 loss after all 525 steps on
+    # EuRoC is within 3e-7 of the every-sample net's, in a sixth of the time
+    # (``lbdu bench train``); its densities vary by < 3e-4 in log along a sequence.
     "cpu-quick": Preset(width=32, window=16, batch=200, lr=5e-3, epochs=8, lambda_g=1e-10,
                         lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-2,
                         noise_epochs=15, noise_hidden=16, chunk_windows=10, dtype="float64",
-                        gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE),
+                        gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE, noise_stride=8),
 }
 
 
