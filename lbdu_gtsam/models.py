@@ -74,6 +74,11 @@ class ModelConfig:
     def __post_init__(self) -> None:
         # config.json holds the word: it becomes the Enum here (a bad one: DataError).
         self.ode_input = OdeInput.parse(self.ode_input, "model config", "ode_input")
+        if isinstance(self.noise_stride, bool) or not isinstance(self.noise_stride, int) \
+                or self.noise_stride < 1:
+            from lbdu_gtsam.errors import DataError
+            raise DataError("model config", f"expected an integer >= 1, got {self.noise_stride!r}",
+                            field="noise_stride")
         if self.noise_log_psd0 is None:
             from lbdu_gtsam.types import EUROC_NOISE, TUMVI_NOISE
 

@@ -177,3 +177,7 @@ def test_noise_stride_holds_the_causal_densities_of_each_anchor(tmp_path):
     old = load_model(tmp_path / "old")
     assert old.cfg.noise_stride == 1
     np.testing.assert_array_equal(learned_noise_psd(old, imu), learned_noise_psd(every, imu))
+    doc["model"]["noise_stride"] = 0
+    (tmp_path / "old/config.json").write_text(json.dumps(doc))
+    with pytest.raises(DataError, match="noise_stride"):
+        load_model(tmp_path / "old")
