@@ -164,7 +164,7 @@ def test_default_kernels_give_the_reference_loss_and_gradient(stage):
 
 def _stage3(stride: int):
     """A stage-3 setup on the synthetic sequence with a non-trivial uncertainty net."""
-    q = _train_seq()
+    q = _train_seq(1200)
     pre = replace(trainer.PRESETS["cpu-quick"], noise_stride=stride)
     model = trainer.new_model([q], pre, EUROC_NOISE, "sim", "raw")
     torch.manual_seed(2)
@@ -185,15 +185,15 @@ def test_noise_maps_give_the_propagated_nll_and_gradient(stride):
     from lbdu_gtsam.training import noise_maps
 
     q, pre, model, ch, b_start, frozen = _stage3(stride)
-    idx, seqs_u = torch.arange(len(ch.seq)), [torch.as_tensor(q.u)]
+    idx, seqs_u = torch.arange(5, len(ch.seq)), [torch.as_tensor(q.u)]
     params = list(model.noise.parameters())
     lv = torch.tensor(trainer.GT_LOG_VAR0, dtype=T) + torch.linspace(-1, 1, 9, dtype=T)
     lv.requires_grad_(True)
     kernels = trainer.TrainKernels(net_dtype=None)
 
     def loss_and_grad(maps):
-        loss = trainer._stage_step(model, "noise", pre, ch, idx, b_start, seqs_u, lv, frozen,
-                                   kernels, maps)["noise"]
+        loss = trainer._stage_step(model, "noise", pre, ch, idx, b_start[idx], seqs_u, lv,
+                                   frozen[idx], kernels, maps)["noise"]
         return float(loss.detach()), torch.autograd.grad(loss, [*params, lv])
     ref, g_ref = loss_and_grad(None)
     corrected = model.ode_measurements(ch.u) - frozen
