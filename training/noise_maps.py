@@ -11,12 +11,12 @@ uncertainty net held over blocks of ``noise_stride`` samples
 ``n_blocks x 6`` numbers, so each window's variances are ``G theta`` with
 ``theta = [psd of block 0 .. n_blocks-1 (6 each), GT floor variances (9)]``.
 
-:func:`build_maps` gets ``G`` once per stage by pushing unit densities (and unit
-floors) through :func:`~lbdu_gtsam.preintegration.preintegrate` itself, the same
-propagation the direct path runs, as one batch of covariances without gradient; each step then costs the
-encoder on ``n_blocks`` windows per chunk and one small product, instead of the
-covariance recursion with its backward pass. The gradient is exact: ``var`` is
-linear in ``theta``.
+:func:`build_maps` gets ``G`` once per stage, without gradient, from
+:mod:`~lbdu_gtsam.preintegration`'s own ``A_k`` and ``B_k Q_k B_k^T`` (the direct
+path's propagation; ``tests/test_training_kernels.py`` checks the two NLLs and
+their gradients agree); each step then costs the encoder on ``n_blocks`` windows
+per chunk and one small product, instead of the covariance recursion with its
+backward pass. The gradient is exact: ``var`` is linear in ``theta``.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from lbdu_gtsam.models import UncertaintyNet
 from lbdu_gtsam import torch_so3
+from lbdu_gtsam.models import UncertaintyNet
 from lbdu_gtsam.preintegration import _error_transition, preintegrate
 from lbdu_gtsam.training import losses
 
