@@ -29,7 +29,10 @@ Stage 3 fits the uncertainty net with the decoupled NLL and a learned
 ground-truth noise floor (deviations from the paper, :mod:`lbdu_gtsam.training.losses`).
 The floor is a training-only parameter: it lives in the checkpoint and in the
 model directory's ``meta.gt_noise_sigma``, never in the IMU model the estimators
-bind. The bias is frozen in stage 3, so its rollout is computed once there.
+bind. The bias is frozen in stage 3, so its rollout is computed once there, and
+so are the window residuals and the linear maps from the densities to the NLL's
+variances (:mod:`~lbdu_gtsam.training.noise_maps`); each step then runs the
+uncertainty net at the anchors of ``noise_stride`` and one small product.
 
 Integration (:mod:`lbdu_gtsam.integration`, the model's ``cfg.integration``): a chunk
 holds ``L + 1`` samples (both ends of its ``L`` steps) so that the midpoint rule has
@@ -57,7 +60,8 @@ from lbdu_gtsam.choices import Integration, RolloutScheme
 from lbdu_gtsam.integration import interval_inputs, interval_psd
 from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels
 from lbdu_gtsam.types import ImuNoise, seconds
-from lbdu_gtsam.training import horizons, losses
+from lbdu_gtsam.training import horizons, losses, noise_maps
+from lbdu_gtsam.training.noise_maps import NoiseMaps
 from lbdu_gtsam.training.data import TrainSeq, initial_bias, input_stats
 
 STAGES = ("gyro", "accel", "noise")
@@ -87,6 +91,7 @@ class Preset:
     # Bias nuisance segment of :func:`fit_linear` (s): the diagnosis's (its Options.segment_s),
     # so what it takes as bias the fit takes as bias too; 4 of cpu-quick's 5 s gyro windows.
     linear_segment_s: float = 20.0
+    noise_stride: int = 1  # ModelConfig.noise_stride: samples between uncertainty-net runs
 
 
 RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
@@ -103,17 +108,20 @@ PRESETS = {
                     gyro_window=16, gyro_batch=1000, rate_scale=RATE_SCALE),
     # Smaller batches for more steps per epoch; 5 s stage-1 windows (module doc); a
     # larger stage-3 rate because the log-densities move by units from the datasheet,
-    # and 15 stage-3 epochs (~35 steps each on EuRoC: 5 had not converged).
+    # and 15 stage-3 epochs (~35 steps each on EuRoC: 5 had not converged). The
+    # uncertainty net at every 8th sample: its stage-3 loss after all 525 steps on
+    # EuRoC is within 3e-7 of the every-sample net's, in a sixth of the time
+    # (``lbdu bench train``); its densities vary by < 3e-4 in log along a sequence.
     "cpu-quick": Preset(width=32, window=16, batch=200, lr=5e-3, epochs=8, lambda_g=1e-10,
                         lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-2,
                         noise_epochs=15, noise_hidden=16, chunk_windows=10, dtype="float64",
-                        gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE),
+                        gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE, noise_stride=8),
     # Ten times cpu-quick's optimizer steps in every stage (10x the epochs on the same
     # windows and batches), nets twice as wide: what 2 cores train in well under 45 min.
     "cpu-full": Preset(width=64, window=16, batch=200, lr=5e-3, epochs=80, lambda_g=1e-10,
                        lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-2,
                        noise_epochs=150, noise_hidden=32, chunk_windows=10, dtype="float64",
-                       gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE),
+                       gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE, noise_stride=8),
 }
 
 
@@ -126,6 +134,9 @@ class TrainKernels:
     rollout_scheme: RolloutScheme = RolloutScheme.PICARD
     net_dtype: str | None = "float32"  # the networks' arithmetic (None: the model's dtype)
     scan: bool = True                  # preintegration by prefix products
+    # Stage 3 from per-window residuals and variance maps built once per stage
+    # (:mod:`~lbdu_gtsam.training.noise_maps`), when they fit in MAX_MAP_BYTES.
+    noise_maps: bool = True
 
     @property
     def rollout(self) -> RolloutKernels:
@@ -136,7 +147,11 @@ class TrainKernels:
         return self.rollout.torch_net_dtype
 
 
-REFERENCE_KERNELS = TrainKernels(RolloutScheme.SEQUENTIAL, net_dtype=None, scan=False)
+REFERENCE_KERNELS = TrainKernels(RolloutScheme.SEQUENTIAL, net_dtype=None, scan=False,
+                                 noise_maps=False)
+# The maps hold (n_blocks * 6 + 9) float32 columns per sample and variance: 120 MB for
+# EuRoC's train split at noise_stride 8, 0.8 GB at stride 1 (then the direct path).
+MAX_MAP_BYTES = 256 * 2 ** 20
 
 
 @dataclass
@@ -240,6 +255,7 @@ def new_model(seqs: list[TrainSeq], preset: Preset, noise: ImuNoise, dataset: st
     lp = np.log(np.r_[np.full(3, noise.gyro_noise ** 2), np.full(3, noise.accel_noise ** 2)])
     cfg = ModelConfig(dataset=dataset, width=preset.width, in_mean=mean, in_std=std,
                       rate_scale=preset.rate_scale, noise_window=16, noise_hidden=preset.noise_hidden,
+                      noise_stride=preset.noise_stride,
                       noise_log_psd0=lp.tolist(), dtype=preset.dtype, ode_input=ode_input,
                       integration=integration)
     return ImuModel(cfg)
@@ -272,12 +288,19 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
                 b_start: torch.Tensor, seqs_u: list[torch.Tensor],
                 gt_log_var: torch.Tensor | None = None,
                 b_frozen: torch.Tensor | None = None,
-                kernels: TrainKernels = TrainKernels()) -> dict[str, torch.Tensor]:
+                kernels: TrainKernels = TrainKernels(),
+                maps: NoiseMaps | None = None) -> dict[str, torch.Tensor]:
     """Loss of one batch of chunks ``idx``: 'ode' (stages 1-2) or 'noise' (GT floor
     ``gt_log_var`` (9,), default :data:`GT_LOG_VAR0`). ``b_frozen``: the batch's rows of
-    :func:`frozen_bias` (rolled here when None)."""
+    :func:`frozen_bias` (rolled here when None); ``maps``: stage 3's of all chunks
+    (:func:`stage_maps`), else the NLL is propagated here."""
     n = stage_shape(stage, preset)[0]
     u, dt = ch.u[idx], ch.dt[idx]
+    if maps is not None:
+        log_psd = noise_log_psd(model, seqs_u, ch.seq[idx.numpy()], maps.anchors[idx],
+                                kernels.torch_net_dtype)
+        lv = torch.tensor(GT_LOG_VAR0, dtype=u.dtype) if gt_log_var is None else gt_log_var
+        return {"noise": noise_maps.nll(maps, idx, log_psd, lv, ch.valid[idx])}
     m = model.ode_measurements(u).detach()  # what the bias is subtracted from
     W = ch.n_steps // n
     valid = ch.valid.view(-1, W)[idx].reshape(-1)
@@ -330,10 +353,7 @@ def _noise_loss(model: ImuModel, ch: Chunks, idx: torch.Tensor, corrected: torch
     scheme = model.cfg.integration
     L = corrected.shape[1]
     k = torch.as_tensor(ch.k0[idx.numpy()])[:, None] + torch.arange(L)
-    wins = torch.stack([model.noise.windows(seqs_u[j], kk)
-                        for j, kk in zip(ch.seq[idx.numpy()], k)])
-    log_psd = model.noise.encode(wins.reshape(-1, *wins.shape[2:]),
-                                 kernels.torch_net_dtype).view(*corrected.shape[:2], 6)
+    log_psd = noise_log_psd(model, seqs_u, ch.seq[idx.numpy()], k, kernels.torch_net_dtype)
     dt = ch.dt[idx]
     w, a = step_inputs(corrected, dt, scheme)
     psd = interval_psd(torch.exp(log_psd), scheme)
@@ -341,6 +361,33 @@ def _noise_loss(model: ImuModel, ch: Chunks, idx: torch.Tensor, corrected: torch
                                                  losses.decoupled_psd(psd), gt_log_var,
                                                  kernels.scan)
     return losses.masked_mean(losses.decoupled_nll_loss(e_R, e_v, e_p, var), valid)
+
+
+def stage_maps(model: ImuModel, ch: Chunks, b_frozen: torch.Tensor,
+               kernels: TrainKernels = TrainKernels()) -> NoiseMaps | None:
+    """Stage 3's :class:`NoiseMaps` of every chunk, or None (the direct path) when
+    ``kernels`` say so or they would exceed :data:`MAX_MAP_BYTES`."""
+    C, L = ch.u.shape[:2]
+    n_blocks = noise_maps.block_anchors(model.noise, ch.k0, L)[0].shape[1]
+    if not kernels.noise_maps or noise_maps.map_bytes(C, L, n_blocks) > MAX_MAP_BYTES:
+        return None
+    with torch.no_grad():
+        corrected = model.ode_measurements(ch.u) - b_frozen
+    return noise_maps.build_maps(model.noise, ch.k0, corrected, ch.dt, ch.R, ch.v, ch.p,
+                                 model.cfg.integration)
+
+
+def noise_log_psd(model: ImuModel, seqs_u: list[torch.Tensor], seq: np.ndarray, k: torch.Tensor,
+                  net_dtype: torch.dtype | None = None) -> torch.Tensor:
+    """``log psd`` (B, L, 6) at samples ``k`` (B, L) of sequences ``seq`` (B,): the window
+    of each distinct (sequence, anchor) pair (``UncertaintyNet.anchors``) encoded once
+    and gathered, as ``UncertaintyNet.forward`` evaluates a whole sequence."""
+    n_max = max(len(u) for u in seqs_u)
+    key = torch.as_tensor(seq)[:, None] * n_max + model.noise.anchors(k)
+    uniq, inv = torch.unique(key, return_inverse=True)   # sorted: grouped by sequence
+    j, a = uniq // n_max, uniq % n_max
+    wins = torch.cat([model.noise.windows(seqs_u[int(q)], a[j == q]) for q in torch.unique(j)])
+    return model.noise.encode(wins, net_dtype)[inv]
 
 
 @dataclass(frozen=True)
@@ -568,13 +615,14 @@ def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
                                       dtype=model.cfg.torch_dtype)
             if first:
                 b_frozen = frozen_bias(model, stage, ch.s, ch.dt, b_start, REROLL_KERNELS)
-        _epoch(r, si, stage, epoch, ch, opts, b_start, b_frozen)
+                maps = stage_maps(model, ch, b_frozen) if stage == "noise" else None
+        _epoch(r, si, stage, epoch, ch, opts, b_start, b_frozen, maps)
     return True
 
 
 def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
            opts: dict[str, torch.optim.Optimizer], b_start: torch.Tensor,
-           b_frozen: torch.Tensor) -> None:
+           b_frozen: torch.Tensor, maps: NoiseMaps | None = None) -> None:
     """One pass over the stage's chunks in a shuffle seeded by (seed, stage, epoch);
     records the mean losses and writes the checkpoint."""
     from tqdm import tqdm
@@ -589,7 +637,7 @@ def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
                        unit="batch", disable=not r.progress)
     for idx in bar:
         ls = _stage_step(r.model, stage, r.preset, ch, idx, b_start[idx], r.seqs_u, r.gt_log_var,
-                         b_frozen[idx])
+                         b_frozen[idx], maps=maps)
         for k, o in opts.items():
             o.zero_grad()
             ls[k].backward()
