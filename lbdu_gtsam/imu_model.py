@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from lbdu_gtsam.spline import knot_slopes
-from lbdu_gtsam.types import ImuNoise, ImuSamples, seconds
+from lbdu_gtsam.types import GRAVITY_MPS2, ImuNoise, ImuSamples, seconds
 
 if TYPE_CHECKING:
     from lbdu_gtsam.models import ImuModel
@@ -65,12 +65,14 @@ def fixed_noise_psd(noise: ImuNoise, n: int) -> np.ndarray:
 @dataclass
 class BoundImuModel:
     """An IMU model bound to one sequence. ``dt_s[k] = t_{k+1} - t_k`` (N-1,) s,
-    computed once at construction (``step`` runs per sample)."""
+    computed once at construction (``step`` runs per sample). ``gravity_mps2``: the
+    gravity magnitude to integrate with (a folded ``gravity_magnitude``, else 9.81)."""
 
     imu: ImuSamples
     bias: BiasDynamics
     noise_psd: np.ndarray
     bias_walk_psd: np.ndarray
+    gravity_mps2: float = GRAVITY_MPS2
     dt_s: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -193,6 +195,13 @@ class LearnedBiasDynamics:
         return out
 
 
+def calibrated_imu(model: "ImuModel", imu: ImuSamples) -> ImuSamples:
+    """Raw ``imu`` with the model's fixed calibration removed
+    (:mod:`lbdu_gtsam.fixed_calibration`): what its Linear, bias ODE and noise net read.
+    The one place the folded effects are applied; a model without any returns ``imu``."""
+    return model.calibration.apply(imu) if model.calibration.effects else imu
+
+
 def ode_measurements(model: "ImuModel", imu: ImuSamples) -> ImuSamples:
     """``imu`` as the learned bias sees it (:meth:`~lbdu_gtsam.models.ImuModel.ode_measurements`):
     Linear-calibrated when the model was trained so, else ``imu`` itself."""
@@ -227,7 +236,9 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
     (for 'tuned' one with a ``tuned_noise`` attribute); it may be None only for 'raw' +
     'fixed'. The bias diffusion is the datasheet value except with 'tuned', whose walk
     densities it is. With the learned bias, the bound ``imu`` is :func:`ode_measurements`
-    (the ODE still reads the raw samples' spline).
+    (the ODE still reads the raw samples' spline). Whenever the model is used, the raw
+    ``imu`` first goes through its fixed calibration (:func:`calibrated_imu`) and the
+    bound gravity is the calibration's.
     """
     from lbdu_gtsam.choices import BiasMode, NoiseMode
 
@@ -240,6 +251,7 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
     if isinstance(model, (str, Path)):
         from lbdu_gtsam.model_dir import load_model
         model = load_model(model)
+    imu = calibrated_imu(model, imu)
     dyn = LearnedBiasDynamics(model, imu) if bias == "learned" else RandomWalkBias()
     if tuned is not None:
         psd, walk = np.tile(tuned.white_psd, (len(imu), 1)), tuned.walk_psd
@@ -248,7 +260,7 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
                else fixed_noise_psd(noise_params, len(imu)))
         walk = bias_walk_psd(noise_params)
     meas = ode_measurements(model, imu) if bias == "learned" else imu
-    return BoundImuModel(meas, dyn, psd, walk)
+    return BoundImuModel(meas, dyn, psd, walk, model.calibration.gravity_mps2)
 
 
 def _tuned_noise(model: "str | Path | ImuModel"):

@@ -36,9 +36,14 @@ def save_model(model, path: str | Path, meta: dict | None = None) -> Path:
 
     from lbdu_gtsam.io.atomic import atomic_path, write_text
 
+    from lbdu_gtsam.fixed_calibration import META_KEY
+
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    doc = {"model": model.cfg.to_json(), "meta": meta or {}}
+    meta = dict(meta or {})
+    if model.calibration.effects:  # the model carries its folded calibration
+        meta[META_KEY] = model.calibration.to_json()
+    doc = {"model": model.cfg.to_json(), "meta": meta}
     with atomic_path(path / WEIGHTS) as tmp:  # an interrupted save never leaves half a file
         torch.save(model.state_dict(), tmp)
     write_text(path / CONFIG, json.dumps(doc, indent=2) + "\n")
@@ -91,6 +96,9 @@ def load_model(path: str | Path):
             raise DataError(weights, f"{bad} of {tensor.numel()} values are NaN or inf (expected "
                             "finite weights; retrain, or resume from an earlier checkpoint)",
                             field=name)
+    from lbdu_gtsam.fixed_calibration import FixedCalibration
+
+    model.calibration = FixedCalibration.from_meta(doc["meta"], path / CONFIG)
     return model.eval()
 
 

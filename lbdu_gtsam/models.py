@@ -40,6 +40,7 @@ import torch
 from torch import nn
 
 from lbdu_gtsam.choices import OdeInput, RolloutScheme
+from lbdu_gtsam.fixed_calibration import FixedCalibration
 from lbdu_gtsam.preintegration import partial_sums
 
 
@@ -319,6 +320,9 @@ class ImuModel(nn.Module):
         self.bias = BiasODE(cfg)
         self.noise = UncertaintyNet(cfg)
         self.linear = LinearCalib()
+        # Folded effects, applied to the raw samples before all of the above
+        # (lbdu_gtsam.fixed_calibration; a model directory's meta.calibration).
+        self.calibration = FixedCalibration()
         self.to(cfg.torch_dtype)
 
     def ode_measurements(self, u: torch.Tensor) -> torch.Tensor:

@@ -22,7 +22,9 @@ Decisions (no bias labels are used; GT bias columns serve evaluation only):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,6 +32,9 @@ from lbdu_gtsam import so3
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.imu_model import imu_inputs
 from lbdu_gtsam.types import ImuSamples, Sequence, seconds
+
+if TYPE_CHECKING:
+    from lbdu_gtsam.fixed_calibration import FixedCalibration
 
 REST_S = 1.0
 # Datasets whose sequences start at rest (the simulator's runs stand still for 2-2.5 s).
@@ -91,6 +96,13 @@ def prepare(seq: Sequence) -> TrainSeq:
     u = np.c_[seq.imu.gyro_radps, seq.imu.accel_mps2]
     return TrainSeq(seq.name, seq.imu.t_ns, u, imu_inputs(seq.imu), np.diff(seconds(seq.imu.t_ns, seq.t0_ns)),
                     R, v, p, seq.dataset, has_v)
+
+
+def recalibrated(q: TrainSeq, calib: "FixedCalibration") -> TrainSeq:
+    """``q`` with a model's fixed calibration removed from its raw samples (``u`` and the
+    spline inputs ``s``), as :func:`lbdu_gtsam.imu_model.bind` does for the estimators."""
+    imu = calib.apply(q.imu)
+    return dataclasses.replace(q, u=np.c_[imu.gyro_radps, imu.accel_mps2], s=imu_inputs(imu))
 
 
 def input_stats(seqs: list[TrainSeq]) -> tuple[list[float], list[float]]:

@@ -6,6 +6,9 @@ so every mode that takes a b0 gets the same one):
 - ``raw``: the measurements as they are (b = 0).
 - ``raw-static``: constant ``b0`` (EuRoC: mean gyro of the first 1 s at rest).
 - ``linear``: the model directory's Linear calibration ``A u~ + c`` (no b0).
+- a model's fixed calibration (folded effects, :mod:`lbdu_gtsam.fixed_calibration`)
+  goes first in ``linear`` and ``learned``, and its gravity replaces 9.81
+  (:func:`gravity_of`).
 - ``learned``: the bias ODE rolled from ``b0`` at the first IMU sample, sample by
   sample as an estimator does (:class:`lbdu_gtsam.imu_model.LearnedBiasDynamics`),
   subtracted from the model's measurements (Linear-calibrated for ``ode_input``
@@ -23,9 +26,16 @@ import numpy as np
 from lbdu_gtsam.choices import OpenLoopMode
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.imu_gaps import ImuGapOptions, check_gaps
-from lbdu_gtsam.imu_model import LearnedBiasDynamics, ode_measurements
+from lbdu_gtsam.imu_model import LearnedBiasDynamics, calibrated_imu, ode_measurements
 from lbdu_gtsam.training.data import STARTS_AT_REST, gt_at_imu, initial_bias
-from lbdu_gtsam.types import Sequence, seconds
+from lbdu_gtsam.types import GRAVITY_MPS2, Sequence, seconds
+
+
+def gravity_of(mode: str, model=None) -> float:
+    """The gravity magnitude (m/s^2) ``mode`` integrates with: the model's (a folded
+    ``gravity_magnitude``) in the modes that use the model, else 9.81."""
+    uses_model = OpenLoopMode.parse(mode, "--mode") in ("linear", "learned")
+    return model.calibration.gravity_mps2 if uses_model and model is not None else GRAVITY_MPS2
 
 
 def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.ndarray]:
@@ -45,20 +55,23 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
         return w - b0[:3], a - b0[3:]
     if model is None:
         raise DataError(seq.path, f"mode '{mode}' needs --model")
+    imu = calibrated_imu(model, seq.imu)
+    w, a = imu.gyro_radps, imu.accel_mps2
     if mode == "linear":
         with torch.no_grad():
             u = torch.as_tensor(np.c_[w, a], dtype=model.cfg.torch_dtype)
             c = model.linear(u).double().numpy()
         return c[:, :3], c[:, 3:]
-    m = ode_measurements(model, seq.imu)   # learned
-    b = LearnedBiasDynamics(model, seq.imu).trajectory(initial_bias(m, seq.dataset),
+    m = ode_measurements(model, imu)   # learned
+    b = LearnedBiasDynamics(model, imu).trajectory(initial_bias(m, seq.dataset),
                                                         progress="learned bias ODE")
     return m.gyro_radps - b[:, :3], m.accel_mps2 - b[:, 3:]
 
 
 def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False,
-              max_imu_gap_s: float | None = None) -> dict:
+              max_imu_gap_s: float | None = None, gravity_mps2: float = GRAVITY_MPS2) -> dict:
     """Integrate from the GT state at the first covered sample; errors against GT.
+    ``gravity_mps2``: the gravity magnitude (:func:`gravity_of`).
 
     An IMU gap longer than ``max_imu_gap_s`` (:mod:`lbdu_gtsam.imu_gaps`; nothing
     bridges one without vision) is a :class:`DataError` naming it.
@@ -86,7 +99,7 @@ def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False,
         pre = preintegrate(torch.as_tensor(w[k0:-1], dtype=T), torch.as_tensor(a[k0:-1], dtype=T),
                            torch.as_tensor(dt, dtype=T))
         R, v, p = predict(torch.as_tensor(R_gt[k0], dtype=T), torch.as_tensor(v_gt[k0], dtype=T),
-                          torch.as_tensor(p_gt[k0], dtype=T), pre)
+                          torch.as_tensor(p_gt[k0], dtype=T), pre, gravity_mps2)
         m = ok[k0:]
         err = torch_so3.log(torch.as_tensor(R_gt[k0:][m], dtype=T).transpose(-1, -2) @ R[m])
     aoe = np.degrees(np.linalg.norm(err.numpy(), axis=1))

@@ -373,6 +373,7 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     gt_log_var = torch.nn.Parameter(torch.tensor(GT_LOG_VAR0, dtype=dtype))
     if init is not None:
         _load_bias_stages(model, Path(init))
+        seqs = _fold_calibration(model, seqs, Path(init))
     ckpt_path = run_dir / CHECKPOINT
     state, opt_state = ({"stage": 0, "epoch": 0, "done": 0, "history": []}, None)
     if resume and ckpt_path.is_file():
@@ -537,6 +538,23 @@ def _load_bias_stages(model: ImuModel, init: Path) -> None:
                for k in ours):
             raise DataError(init, f"{name} weights do not fit this run (other preset or sequences)")
         getattr(model, name).load_state_dict(theirs)
+
+
+def _fold_calibration(model: ImuModel, seqs: list[TrainSeq], init: Path) -> list[TrainSeq]:
+    """``init``'s fixed calibration (folded effects) carried into ``model`` and removed
+    from the training samples, so the stages continue on the corrected measurements.
+    (The normalization stays ``init``'s: :func:`_load_bias_stages` checks it on the raw data.)"""
+    from lbdu_gtsam.errors import DataError
+    from lbdu_gtsam.model_dir import load_model
+    from lbdu_gtsam.training.data import recalibrated
+    from lbdu_gtsam.types import GRAVITY_MPS2
+
+    model.calibration = calib = load_model(init).calibration
+    if calib.gravity_mps2 != GRAVITY_MPS2:
+        raise DataError(init, "training integrates with 9.81 m/s^2; a folded "
+                        "gravity_magnitude cannot be retrained (fold it without retraining)",
+                        field="meta.calibration")
+    return [recalibrated(q, calib) for q in seqs] if calib.effects else seqs
 
 
 def _checkpoint(path: Path, model: ImuModel, opts: dict, state: dict,

@@ -36,6 +36,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="with --vision: stop the estimators S s after the start")
     p.add_argument("--sigma-px", type=positive_float,
                    help="estimators' feature noise std in px (default 1)")
+    p.add_argument("--write-model", metavar="M2",
+                   help="with --model M: write M plus the accepted effects (fitted on the "
+                   "fitting split, a fixed calibration before the model) as a new model "
+                   "directory M2, and report M against M2 on the held-out data (new or "
+                   "empty unless --overwrite)")
+    p.add_argument("--retrain", action="store_true",
+                   help="with --write-model: continue M's training stages on the corrected "
+                   "measurements of its training split (as `lbdu train --init M2`)")
     p.add_argument("--json", action="store_true", help="print diagnosis.json to stdout")
     p.set_defaults(func=run)
 
@@ -47,12 +55,16 @@ def run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.io.asl import load_sequence
     from lbdu_gtsam.io.out_dir import prepare_out_dir
 
+    mode = args.mode or ("learned" if args.model else "raw")
+    _check_fold_args(args, mode)
     inputs = tuple(args.data + (args.train or []) + ([args.model] if args.model else []))
     prepare_out_dir(args.out, overwrite=args.overwrite, inputs=inputs)
-    data = [load_sequence(p) for p in args.data]
-    train = [load_sequence(p) for p in args.train] if args.train else None
-    mode = args.mode or ("learned" if args.model else "raw")
-    model = ModelBinding(args.model, mode, data + (train or []))
+    raw_data = [load_sequence(p) for p in args.data]
+    raw_train = [load_sequence(p) for p in args.train] if args.train else None
+    model = ModelBinding(args.model, mode, raw_data + (raw_train or []))
+    # The model's own fixed calibration (folded effects) first: what its stages read.
+    data = [model.calibrate(s) for s in raw_data]
+    train = [model.calibrate(s) for s in raw_train] if raw_train else None
     opts = pipeline.Options(trace_window_s=args.window, segment_s=args.segment,
                             alpha=args.alpha)
     name = mode if mode == "raw" else f"{mode} ({args.model})"
@@ -67,7 +79,14 @@ def run(args: argparse.Namespace) -> int:
             args.vision, tuple(e.strip() for e in args.estimators.split(",") if e.strip()),
             args.seed, args.duration, options, args.alpha)
         vio = innovations.Estimators(vo, args.model, mode)
-    d = pipeline.diagnose(data, train, opts, model, name, vio)
+    d = pipeline.diagnose(data, train, opts, model, name, vio, model.gravity_mps2)
+    if args.write_model:
+        from lbdu_gtsam.diagnose import fold, loop
+        fold.write_model(args.model, args.write_model, d.fix, args.retrain)
+        after = ModelBinding(args.write_model, mode, raw_data + (raw_train or []))
+        d.json["loop"] = loop.compare(raw_data, raw_train, model, after, opts, args.model,
+                                      args.write_model, vio.vision if vio else None)
+        print(f"wrote model {args.write_model}: {', '.join(e.name for e in d.fix.effects)}")
     out = report.write(d, args.out)
     if args.json:
         print(json.dumps(d.json, indent=2))
@@ -79,3 +98,17 @@ def run(args: argparse.Namespace) -> int:
             print("VIO before/after the fix:", report.vio_fix_summary(d.json["before_after_vio"]))
         print("accepted effects:", ", ".join(d.json["accepted"]) or "none")
     return 0
+
+
+def _check_fold_args(args: argparse.Namespace, mode: str) -> None:
+    """--write-model needs a model it can extend; refused before any work."""
+    from lbdu_gtsam.errors import DataError
+
+    if args.retrain and not args.write_model:
+        raise DataError("--retrain", "needs --write-model M2")
+    if args.write_model:
+        if not args.model or mode == "raw":
+            raise DataError("--write-model", "needs --model M and --mode linear or learned "
+                            "(the raw mode has no model to extend)")
+        from lbdu_gtsam.diagnose.fold import check_new_model_dir
+        check_new_model_dir(args.write_model, args.model, args.overwrite)

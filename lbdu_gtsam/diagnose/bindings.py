@@ -24,6 +24,7 @@ its first sample, when the full sequence was registered (``sequences``).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Iterable
 
@@ -33,7 +34,8 @@ import torch
 from lbdu_gtsam.choices import ModelMode
 from lbdu_gtsam.diagnose.residuals import InputModel, RawInputs
 from lbdu_gtsam.errors import DataError
-from lbdu_gtsam.imu_model import BoundImuModel, bind, fixed_noise_psd
+from lbdu_gtsam.fixed_calibration import FixedCalibration
+from lbdu_gtsam.imu_model import BoundImuModel, bind, calibrated_imu, fixed_noise_psd
 from lbdu_gtsam.types import Sequence
 
 
@@ -82,9 +84,32 @@ class ModelBinding:
             self.model = load_model(model_dir)
             # Only the inputs are differentiated; the weights are constants here.
             self.model.requires_grad_(False)
-        self._full = {s.name: s for s in sequences}
+            # The residuals read the samples the model's Linear, ODE and noise net read:
+            # the fixed calibration goes on the sequence first (:meth:`calibrate`), and
+            # the binding is the model's stages alone.
+            self.calibration, self.model.calibration = self.model.calibration, FixedCalibration()
+        self._full = {s.name: self.calibrate(s) for s in sequences}
         self._cache: dict[int, tuple[object, InputModel]] = {}
         self._full_bias: dict[str, np.ndarray] = {}
+
+    calibration: FixedCalibration = FixedCalibration()
+
+    @property
+    def gravity_mps2(self) -> float:
+        """The model's gravity magnitude (a folded ``gravity_magnitude``, else 9.81)."""
+        return self.calibration.gravity_mps2
+
+    def calibrate(self, seq: Sequence) -> Sequence:
+        """``seq`` with the model's fixed calibration removed from its raw samples (the
+        path of :func:`lbdu_gtsam.imu_model.calibrated_imu`); call it on every sequence
+        before the pipeline (raw mode: the model is not used, ``seq`` itself)."""
+        if self.model is None or not self.calibration.effects:
+            return seq
+        self.model.calibration = self.calibration
+        try:
+            return dataclasses.replace(seq, imu=calibrated_imu(self.model, seq.imu))
+        finally:
+            self.model.calibration = FixedCalibration()
 
     def __call__(self, seq: Sequence) -> InputModel:
         hit = self._cache.get(id(seq.imu))

@@ -12,8 +12,10 @@ To add a candidate, subclass :class:`Candidate`, set the three class attributes,
 implement ``directions`` and decorate it with :func:`register`. The fix removes an
 estimated effect with :meth:`Candidate.correct`: by default the injection side run
 backwards, ``effects.EFFECTS[name]().apply(imu, -theta, R_WB)``, which is exact for
-the effects linear in the samples (time offset, drift, lever arm, gravity) and
-first-order for the rest; a candidate without an injection twin overrides it.
+the effects additive in the samples (time offset, drift, lever arm, g-sensitivity,
+gravity); the scales, misalignments and the nonlinearity override it with their
+exact inverse, so that a folded fix (:mod:`lbdu_gtsam.fixed_calibration`) undoes a
+planted effect to round-off, not to first order.
 
 Every convention (signs, parameter order, the lever arm's derivative filter)
 matches ``effects.EFFECTS[name]().apply(imu, value, R_WB)``, so an estimate is
@@ -121,9 +123,33 @@ def _matrix(x: np.ndarray, col: int, entries) -> np.ndarray:
     return D
 
 
+def _blocks(imu: ImuSamples, col: int, fn) -> ImuSamples:
+    """``imu`` with sensor block ``col`` (0 gyro, 3 accel) mapped by ``fn``."""
+    if col == 0:
+        return ImuSamples(imu.t_ns, fn(imu.gyro_radps), imu.accel_mps2)
+    return ImuSamples(imu.t_ns, imu.gyro_radps, fn(imu.accel_mps2))
+
+
+class _Scale(Candidate):
+    _col: ClassVar[int]
+
+    def correct(self, imu, theta, R_WB=None):
+        return _blocks(imu, self._col, lambda x: x / (1.0 + np.asarray(theta, float)))
+
+
+class _Misalignment(Candidate):
+    _col: ClassVar[int]
+
+    def correct(self, imu, theta, R_WB=None):
+        M = np.eye(3)
+        for (i, j), m in zip(LOWER, np.asarray(theta, float)):
+            M[i, j] = m
+        return _blocks(imu, self._col, lambda x: np.linalg.solve(M, x.T).T)
+
+
 @register
-class GyroScale(Candidate):
-    name, labels, unit = "gyro_scale", AXES, "fraction"
+class GyroScale(_Scale):
+    name, labels, unit, _col = "gyro_scale", AXES, "fraction", 0
     doc = "gyro_i += s_i gyro_i"
 
     def directions(self, d: InputData) -> np.ndarray:
@@ -131,8 +157,8 @@ class GyroScale(Candidate):
 
 
 @register
-class AccelScale(Candidate):
-    name, labels, unit = "accel_scale", AXES, "fraction"
+class AccelScale(_Scale):
+    name, labels, unit, _col = "accel_scale", AXES, "fraction", 3
     doc = "accel_i += s_i accel_i"
 
     def directions(self, d: InputData) -> np.ndarray:
@@ -140,8 +166,8 @@ class AccelScale(Candidate):
 
 
 @register
-class GyroMisalignment(Candidate):
-    name, labels, unit = "gyro_misalignment", ("yx", "zx", "zy"), "rad"
+class GyroMisalignment(_Misalignment):
+    name, labels, unit, _col = "gyro_misalignment", ("yx", "zx", "zy"), "rad", 0
     doc = "gyro += L gyro, L strictly lower triangular (yx, zx, zy)"
 
     def directions(self, d: InputData) -> np.ndarray:
@@ -149,8 +175,8 @@ class GyroMisalignment(Candidate):
 
 
 @register
-class AccelMisalignment(Candidate):
-    name, labels, unit = "accel_misalignment", ("yx", "zx", "zy"), "rad"
+class AccelMisalignment(_Misalignment):
+    name, labels, unit, _col = "accel_misalignment", ("yx", "zx", "zy"), "rad", 3
     doc = "accel += L accel, L strictly lower triangular (yx, zx, zy)"
 
     def directions(self, d: InputData) -> np.ndarray:
@@ -179,6 +205,12 @@ class AccelNonlinearity(Candidate):
         # rectifies the vibration (a slowly varying bias k <v^2>). On EuRoC MH_05
         # the vibration power (0.2-0.8 (m/s^2)^2) rivals the horizontal motion's.
         return _per_axis(d.smooth(d.imu.accel_mps2 ** 2), 3)
+
+    def correct(self, imu, theta, R_WB=None):
+        # The root of k x^2 + x - y = 0 near y, written stably for small k y.
+        k = np.asarray(theta, float)
+        y = imu.accel_mps2
+        return _blocks(imu, 3, lambda _: 2.0 * y / (1.0 + np.sqrt(1.0 + 4.0 * k * y)))
 
 
 @register

@@ -32,6 +32,7 @@ import numpy as np
 from lbdu_gtsam.diagnose import stats
 from lbdu_gtsam.diagnose.calibration import GRAVITY_TERM, ImuCalibration
 from lbdu_gtsam.diagnose.candidates import CANDIDATES
+from lbdu_gtsam.fixed_calibration import FixedCalibration, FoldedEffect
 from lbdu_gtsam.diagnose.regression import (Selection, forward_select, joint_estimates,
                                             nested_tests)
 from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, window_residuals,
@@ -148,7 +149,7 @@ def _whiten(r: np.ndarray, cov: np.ndarray) -> np.ndarray:
 
 
 def residual_statistics(seqs: list[Sequence], window_s: float, bias: SegmentBias,
-                        model: ModelFactory = raw_model) -> dict:
+                        model: ModelFactory = raw_model, gravity: float = GRAVITY_MPS2) -> dict:
     """Mean/trend, whiteness, consistency and spectrum of end-of-window residuals after
     the per-segment bias, pooled over ``seqs``; plus the bias-walk check (steps of the
     segment biases against the claimed walk)."""
@@ -157,7 +158,8 @@ def residual_statistics(seqs: list[Sequence], window_s: float, bias: SegmentBias
         m = model(seq)
         starts, L = _windows(seq, window_s)
         t0 = (seq.imu.t_ns[starts] - seq.t0_ns) * 1e-9
-        wr = window_residuals(seq, gt_at_imu(seq), starts, L, m, bias=bias.at(seq.name, t0))
+        wr = window_residuals(seq, gt_at_imu(seq), starts, L, m, bias=bias.at(seq.name, t0),
+                              gravity=gravity)
         b_seg, se_seg = bias.segments(seq.name)
         segment_s = bias.segment_s
         rs.append(wr.r), zs.append(_whiten(wr.r, wr.cov)), ts.append(wr.t0_s)
@@ -226,28 +228,36 @@ class Diagnosis:
     calibration: ImuCalibration
     problem: TraceProblem
     selection: Selection
+    fix: FixedCalibration = FixedCalibration()  # the calibration with stderr and provenance
 
 
 def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
              opts: Options = Options(), model: ModelFactory = raw_model,
-             model_name: str = "raw", vio: Estimators | None = None) -> Diagnosis:
+             model_name: str = "raw", vio: Estimators | None = None,
+             gravity: float = GRAVITY_MPS2) -> Diagnosis:
     """The whole loop (module docstring). ``data``/``train`` need ground truth.
-    ``vio``: the estimators to run with vision, or None."""
-    problem, sel = trace(data, opts, model)
+    ``vio``: the estimators to run with vision, or None; ``gravity``: the model's
+    gravity magnitude, m/s^2 (a folded ``gravity_magnitude``, else 9.81)."""
+    problem, sel = trace(data, opts, model, gravity)
     accepted = {t.name for t in sel.accepted}
     first = sel.tests[0] if sel.tests else []
     split = _split(data, train)
-    fit_problem, fit_sel = trace(split.fit, opts, model)
+    fit_problem, fit_sel = trace(split.fit, opts, model, gravity)
     # The fix is the accepted effects', their values fitted on the fitting data alone, so
     # the held-out comparison tests values it never saw.
     names = [t.name for t in sel.accepted]
-    calib = ImuCalibration([(n, theta) for n, (theta, _) in
-                            zip(names, joint_estimates(fit_problem.design, names))])
-    before_after, after_tests = _evaluate_fix(split.evaluate, calib, opts, model)
+    fits = joint_estimates(fit_problem.design, names)
+    calib = ImuCalibration([(n, theta) for n, (theta, _) in zip(names, fits)])
+    fix = FixedCalibration(tuple(
+        FoldedEffect(n, tuple(map(float, th)), tuple(map(float, se)),
+                     tuple(s.name for s in split.fit), split.described)
+        for n, (th, se) in zip(names, fits)))
+    before_after, after_tests = _evaluate_fix(split.evaluate, calib, opts, model, gravity)
     # Bias for the statistics: the nuisance only, so unexplained effects stay visible.
     bias_data = SegmentBias(problem, Selection(), opts.segment_s)
-    st_before = [residual_statistics(data, w, bias_data, model) for w in opts.stat_windows_s]
-    st_trace = residual_statistics(data, opts.trace_window_s, bias_data, model)
+    st_before = [residual_statistics(data, w, bias_data, model, gravity)
+                 for w in opts.stat_windows_s]
+    st_trace = residual_statistics(data, opts.trace_window_s, bias_data, model, gravity)
     doc = {
         "data": [s.name for s in data], "train": [s.name for s in train] if train else [],
         "model": model_name, "options": dataclasses.asdict(opts),
@@ -260,7 +270,7 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
         "accepted": [t.name for t in sel.accepted],
         "accepted_joint": _effect_rows(sel.accepted, accepted),
         "fix": {"fitted_on": split.described, "fit_accepted": [t.name for t in fit_sel.accepted],
-                **calib.to_json()},
+                **calib.to_json(), "effects": fix.to_json()["effects"]},
         "before_after_open_loop": before_after,
         "after_fix_remaining": _effect_rows(after_tests, set()),
         "statistics": st_before,
@@ -270,7 +280,7 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
     }
     if vio is not None:
         doc["vio"], doc["before_after_vio"] = _vio_sections(vio, data, calib, split)
-    return Diagnosis(doc, calib, problem, sel)
+    return Diagnosis(doc, calib, problem, sel, fix)
 
 
 @dataclass(frozen=True)
@@ -302,23 +312,24 @@ def _split(data: list[Sequence], train: list[Sequence] | None) -> _Split:
 
 
 def _evaluate_fix(eval_seqs: list[Sequence], calib: ImuCalibration, opts: Options,
-                  model: ModelFactory) -> tuple[list[dict], list]:
+                  model: ModelFactory, gravity: float = GRAVITY_MPS2) -> tuple[list[dict], list]:
     """Open-loop errors of ``eval_seqs`` per horizon before and after ``calib``, and the
     candidate tests of the residual structure left after it (at the trace window)."""
     after_seqs = [with_imu(s, calib) for s in eval_seqs]
     no_effect = Options(**{**dataclasses.asdict(opts), "candidates": ()})
-    p_before = trace(eval_seqs, no_effect, model)[0]
+    p_before = trace(eval_seqs, no_effect, model, gravity)[0]
     # The fitted gravity is not a property of the samples: the after-side integrates with it.
-    p_after = trace(after_seqs, opts, model, calib.gravity_mps2)[0]
+    g_after = gravity + calib.gravity_mps2 - GRAVITY_MPS2
+    p_after = trace(after_seqs, opts, model, g_after)[0]
     bias_before = SegmentBias(p_before, Selection(), opts.segment_s)
     bias_after = SegmentBias(p_after, Selection(), opts.segment_s)
     before_after = []
     for sb, sa in zip(eval_seqs, after_seqs):
         for h in opts.horizons_s:
             before_after.append({"sequence": sb.name, "horizon_s": h,
-                                 "before": open_loop_errors(sb, h, bias_before, model),
-                                 "after": open_loop_errors(sa, h, bias_after, model,
-                                                          calib.gravity_mps2)})
+                                 "before": open_loop_errors(sb, h, bias_before, model,
+                                                           gravity),
+                                 "after": open_loop_errors(sa, h, bias_after, model, g_after)})
     after_tests = (nested_tests(p_after.design, p_after.design.nuisance,
                                 list(p_after.design.columns)) if calib.terms else [])
     return before_after, after_tests

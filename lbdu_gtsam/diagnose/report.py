@@ -228,5 +228,9 @@ def write(d: Diagnosis, out: str | Path) -> Path:
     d.json["plots"] = plots(d, out)
     write_text(out / "diagnosis.json", json.dumps(d.json, indent=2))
     d.calibration.save(out / "calibration.json")
-    write_text(out / "report.md", markdown(d))
+    text = markdown(d)
+    if "loop" in d.json:  # --write-model: M against M2
+        from lbdu_gtsam.diagnose import loop
+        text = text.rstrip("\n") + "\n" + "\n".join(loop.markdown(d.json["loop"])) + "\n"
+    write_text(out / "report.md", text)
     return out
