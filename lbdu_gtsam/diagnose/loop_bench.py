@@ -1,0 +1,155 @@
+"""``lbdu bench loop``: undeclared effects through the whole loop, on real data, with a
+learned model (the slow check of issue 14; not in CI).
+
+Each planted case copies the raw IMU of one EuRoC test sequence (``--data``, cropped
+to ``--seconds`` from its start, which EuRoC spends at rest) and plants one effect
+with :mod:`lbdu_gtsam.effects`, declared nowhere: a 1 % gyro scale, a 5 ms IMU time
+offset, a 1e-3 rad/s per m/s^2 g-sensitivity. For each case (and the unplanted copy,
+the negative control):
+
+1. diagnose under the learned model M (``--model``), the fix fitted on the first
+   half, as ``lbdu diagnose --model M`` without ``--train``;
+2. write M2 = M + the accepted fix (:func:`lbdu_gtsam.diagnose.fold.write_model`);
+3. run the MSCKF and the smoother on the held-out second half (started there from
+   the ground truth, simulated tracks of one seed, the same tracks for every run)
+   under M and under M2 (:func:`lbdu_gtsam.diagnose.loop.vio_before_after`).
+
+Pass criteria: the planted effect ranked first; its estimate, less the same
+estimate on the unplanted copy (the data's own effects under M), within 20 % of the
+planted size on every axis; each estimator's APE under M2 on the planted copy
+within 10 % of its APE under M on the unplanted copy. Negative control: M2 fitted on
+the unplanted copy changes each estimator's APE by less than 5 %.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lbdu_gtsam.types import Sequence
+
+PLANTS: tuple[tuple[str, float], ...] = (("gyro_scale", 0.01), ("imu_time_offset", 0.005),
+                                         ("gyro_g_sensitivity", 1e-3))
+ESTIMATORS = ("msckf", "smoother")
+SIZE_TOL, APE_BACK_TOL, CONTROL_TOL = 0.20, 0.10, 0.05
+
+
+@dataclass(frozen=True)
+class CaseResult:
+    """One planted case (``effect`` None: the control)."""
+
+    effect: str | None
+    planted: float
+    ranked_first: str
+    size_axes: tuple[float, ...]       # planted part of the estimate, per axis
+    accepted: tuple[str, ...]
+    ape_m: dict[str, float]            # under M on this copy
+    ape_m2: dict[str, float]           # under M2 on this copy
+
+
+def plant(seq: Sequence, name: str | None, value: float) -> Sequence:
+    from lbdu_gtsam.effects import EFFECTS
+
+    if name is None:
+        return seq
+    return dataclasses.replace(seq, imu=EFFECTS[name]().apply(seq.imu, value))
+
+
+def crop(seq: Sequence, seconds: float | None) -> Sequence:
+    if seconds is None:
+        return seq
+    n = int(np.searchsorted(seq.imu.t_ns, seq.imu.t_ns[0] + int(seconds * 1e9)))
+    return dataclasses.replace(seq, imu=seq.imu.slice(0, n))
+
+
+def _estimate(doc: dict, name: str) -> np.ndarray:
+    row = next(r for r in doc["ranked_effects"] if r["name"] == name)
+    return np.array([a["estimate"] for a in row["axes"]])
+
+
+def run_case(seq: Sequence, name: str | None, value: float, m_dir: Path, work: Path,
+             vo, control_doc: dict | None) -> tuple[CaseResult, dict]:
+    """Diagnose, fold and rerun the estimators on one planted copy of ``seq``."""
+    from lbdu_gtsam.diagnose import fold, loop, pipeline
+    from lbdu_gtsam.diagnose.bindings import ModelBinding
+
+    s = plant(seq, name, value)
+    binding = ModelBinding(m_dir, "learned", [s])
+    d = pipeline.diagnose([s], None, pipeline.Options(), binding, "learned")
+    m2 = fold.write_model(m_dir, work / f"m2_{name or 'control'}", d.fix)
+    split = pipeline._split([s], None)
+    runs = [e for q, t in split.held_out for e in loop.vio_before_after(q, vo, m_dir, m2, t)]
+    ape = {side: {e["estimator"]: e[side]["metrics"].get("ape_m", float("nan")) for e in runs}
+           for side in ("before", "after")}
+    size: tuple[float, ...] = ()
+    if name is not None and control_doc is not None:
+        size = tuple((_estimate(d.json, name) - _estimate(control_doc, name)).tolist())
+    first = d.json["ranked_effects"][0]["name"] if d.json["ranked_effects"] else "none"
+    return CaseResult(name, value, first, size, tuple(d.json["accepted"]), ape["before"],
+                      ape["after"]), d.json
+
+
+def table(control: CaseResult, cases: list[CaseResult]) -> tuple[list[str], bool]:
+    """The pass/fail table (markdown) and whether every criterion passed."""
+    out = ["| case | ranked first | size (planted part, per axis) | rel. error | "
+           + " | ".join(f"{e} APE M clean / M planted / M2 planted m" for e in ESTIMATORS)
+           + " | pass |", "|---|---|---|---|" + "---|" * len(ESTIMATORS) + "---|"]
+    ok_all = True
+    for c in cases:
+        rel = max(abs(v / c.planted - 1.0) for v in c.size_axes)
+        back = [abs(c.ape_m2[e] / control.ape_m[e] - 1.0) for e in ESTIMATORS]
+        checks = [c.ranked_first == c.effect, rel <= SIZE_TOL,
+                  all(b <= APE_BACK_TOL for b in back)]
+        ok_all &= all(checks)
+        cells = [f"{control.ape_m[e]:.4f} / {c.ape_m[e]:.4f} / {c.ape_m2[e]:.4f} "
+                 f"({100 * b:+.1f} %)" for e, b in zip(ESTIMATORS, back)]
+        out.append(f"| {c.effect}={c.planted:g} | {c.ranked_first} "
+                   f"{'PASS' if checks[0] else 'FAIL'} | "
+                   + ", ".join(f"{v:.4g}" for v in c.size_axes)
+                   + f" | {100 * rel:.1f} % {'PASS' if checks[1] else 'FAIL'} | "
+                   + " | ".join(cells) + f" {'PASS' if checks[2] else 'FAIL'} | "
+                   + ("PASS" if all(checks) else "FAIL") + " |")
+    change = [abs(control.ape_m2[e] / control.ape_m[e] - 1.0) for e in ESTIMATORS]
+    ok_c = all(x < CONTROL_TOL for x in change)
+    ok_all &= ok_c
+    out.append(f"| control (unplanted; accepted: {', '.join(control.accepted) or 'none'}) | "
+               f"{control.ranked_first} | – | – | "
+               + " | ".join(f"{control.ape_m[e]:.4f} / – / {control.ape_m2[e]:.4f} "
+                            f"({100 * x:+.1f} %)" for e, x in zip(ESTIMATORS, change))
+               + f" | {'PASS' if ok_c else 'FAIL'} |")
+    return out, ok_all
+
+
+def bench_loop(args: argparse.Namespace) -> int:
+    """The bench (module doc); prints the table, exits 1 when a criterion fails."""
+    from lbdu_gtsam.diagnose.innovations import VisionOptions
+    from lbdu_gtsam.errors import DataError
+    from lbdu_gtsam.io.asl import load_sequence
+
+    data = args.data or os.environ.get("LBDU_DATA")
+    if not data or not args.model:
+        raise DataError("lbdu bench loop", "needs --data (a EuRoC test sequence folder) and "
+                        "--model (a learned EuRoC model directory)")
+    seq = crop(load_sequence(data), args.seconds)
+    vo = VisionOptions("simulate", ESTIMATORS, seed=0)
+    with tempfile.TemporaryDirectory(prefix="lbdu-loop-") as work:
+        control, control_doc = run_case(seq, None, 0.0, Path(args.model), Path(work), vo, None)
+        cases = [run_case(seq, n, v, Path(args.model), Path(work), vo, control_doc)[0]
+                 for n, v in PLANTS]
+    lines, ok = table(control, cases)
+    header = [f"lbdu bench loop: {seq.name}, first {len(seq.imu) / seq.imu.rate_hz:.0f} s, "
+              f"model {args.model}; fix fitted on the first half, estimators on the second "
+              f"(simulated tracks, seed 0)", ""]
+    if args.json:
+        print(json.dumps({"control": dataclasses.asdict(control),
+                          "cases": [dataclasses.asdict(c) for c in cases], "pass": ok}, indent=2))
+    else:
+        print("\n".join(header + lines))
+    return 0 if ok else 1
