@@ -212,3 +212,35 @@ def test_planted_gyro_scale_loop_through_write_model(planted_run, tmp_path):
             continue
         assert b["aoe_deg"] > 1.5 * r["aoe_deg"]            # the plant shows
         assert abs(a["aoe_deg"] / r["aoe_deg"] - 1.0) < 0.15  # and M2 removes it
+
+
+def test_training_from_a_folded_model_continues_on_the_corrected_samples(euroc_root, tmp_path):
+    """``train(init=M2)`` (``lbdu train --init M2``, ``--retrain``) removes M2's fixed
+    calibration from the training samples: the gyro stage's Linear fit on samples
+    scaled down by 1 + s is the fit on the raw samples with its columns scaled by 1 + s
+    (least squares is equivariant under a linear change of the inputs)."""
+    from dataclasses import replace
+
+    from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.training.data import prepare
+    from lbdu_gtsam.training.trainer import PRESETS, new_model, train
+
+    seq = load_sequence(euroc_root / "V1_02_medium")
+    k0 = int(np.searchsorted(seq.imu.t_ns, seq.gt.t_ns[0]))
+    tiny = [prepare(replace(seq, imu=seq.imu.slice(0, k0 + 800)))]
+    pre = replace(PRESETS["cpu-quick"], width=8, gyro_window=80, gyro_batch=4)
+    m = save_model(new_model(tiny, pre, EUROC_NOISE, "euroc", ode_input="linear"), tmp_path / "m")
+    s = np.array([0.01, -0.02, 0.015])
+    m2_model = load_model(m)
+    m2_model.calibration = folded(("gyro_scale", s.tolist()))
+    m2 = save_model(m2_model, tmp_path / "m2")
+    kw = dict(stages=["gyro"], preset=pre, noise=EUROC_NOISE, dataset="euroc", progress=False,
+              stop_after_epochs=0)   # the Linear fit at the stage's start, no epoch
+    plain = train(tiny, tmp_path / "a", init=m, **kw)
+    refit = train(tiny, tmp_path / "b", init=m2, **kw)
+    assert refit.calibration == m2_model.calibration
+    A, A2 = plain.linear.A_g.detach().numpy(), refit.linear.A_g.detach().numpy()
+    assert np.abs(A - np.eye(3)).max() > 1e-3   # the fit moved A
+    np.testing.assert_allclose(A2, A * (1.0 + s), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(refit.linear.c_g.detach().numpy(),
+                               plain.linear.c_g.detach().numpy(), rtol=0, atol=1e-9)

@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         vo = innovations.VisionOptions(
             args.vision, tuple(e.strip() for e in args.estimators.split(",") if e.strip()),
             args.seed, args.duration, options, args.alpha)
-        vio = innovations.Estimators(vo, args.model, mode)
+        vio = innovations.Estimators(vo, args.model, mode, {s.name: s for s in raw_data})
     d = pipeline.diagnose(data, train, opts, model, name, vio, model.gravity_mps2)
     if args.write_model:
         from lbdu_gtsam.diagnose import fold, loop

@@ -16,6 +16,12 @@ input Jacobian is taken (:func:`~.residuals.input_jacobian`): its response to an
 input perturbation is integrated at the ODE's rate scale (1e-5 rad/s^2), orders
 below the perturbation's direct effect over one window.
 
+A model with folded effects (``lbdu diagnose --write-model``,
+:mod:`lbdu_gtsam.fixed_calibration`): its fixed calibration is applied to the raw
+samples of every sequence first (:meth:`ModelBinding.calibrate`, the path ``bind``
+takes), then the modes above read them; a folded ``gravity_magnitude`` is the
+binding's :attr:`ModelBinding.gravity_mps2`.
+
 ``b0``: the training rule (:func:`lbdu_gtsam.training.data.initial_bias`) on the
 first sample. A stretch cut out of a longer sequence (the pipeline's second
 halves) does not start at rest; it starts from the full sequence's rolled bias at

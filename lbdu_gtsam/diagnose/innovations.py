@@ -223,15 +223,36 @@ class Estimators:
     vision: VisionOptions
     model_dir: str | Path | None = None
     mode: str = "raw"
+    # The raw sequences by name, where the diagnosis reads them through the model's fixed
+    # calibration (folded effects): the runner's ``bind`` applies it again, so the
+    # estimators get the raw samples (:meth:`_raw`).
+    raw: dict[str, Sequence] = field(default_factory=dict)
+
+    def _raw(self, seq: Sequence) -> Sequence:
+        r = self.raw.get(seq.name)
+        return r if r is not None and len(r.imu) == len(seq.imu) else seq
 
     def consistency(self, seq: Sequence) -> list[dict]:
         """:func:`estimator_consistency` on the whole of ``seq``, without the fix."""
-        return estimator_consistency(seq, self.vision, self.model_dir, self.mode)
+        return estimator_consistency(self._raw(seq), self.vision, self.model_dir, self.mode)
 
     def before_after(self, seq: Sequence, calib: ImuCalibration,
                      start_ns: int | None = None) -> list[dict]:
-        """:func:`fix_before_after`."""
-        return fix_before_after(seq, calib, self.vision, self.model_dir, self.mode, start_ns)
+        """:func:`fix_before_after`; for a model that already folds effects, its own
+        fix goes after them: M against a temporary M + fix (:mod:`.loop`)."""
+        raw = self._raw(seq)
+        if raw is seq or self.mode != "learned":
+            return fix_before_after(raw, calib, self.vision, self.model_dir, self.mode, start_ns)
+        import tempfile
+
+        from lbdu_gtsam.diagnose import fold, loop
+        from lbdu_gtsam.fixed_calibration import FixedCalibration, FoldedEffect
+
+        fix = FixedCalibration(tuple(FoldedEffect(n, tuple(map(float, v)), (0.0,) * len(v), (),
+                                                  "diagnosis fix") for n, v in calib.terms))
+        with tempfile.TemporaryDirectory(prefix="lbdu-fix-") as tmp:
+            m2 = fold.write_model(self.model_dir, Path(tmp) / "m2", fix)
+            return loop.vio_before_after(raw, self.vision, Path(self.model_dir), m2, start_ns)
 
 
 def run_estimators(problem, estimators: tuple[str, ...], alpha: float = 0.01,

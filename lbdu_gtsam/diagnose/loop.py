@@ -72,7 +72,12 @@ def _side(seqs: list[Sequence], binding: ModelBinding, opts: Options) -> dict:
 def vio_before_after(seq: Sequence, vo, m_dir: Path, m2_dir: Path,
                      start_ns: int | None = None) -> list[dict]:
     """Each estimator of ``vo`` on raw ``seq`` from ``start_ns`` under M and under M2
-    (learned bias and noise), the tracks of M's problem reused for M2's."""
+    (learned bias and noise), the tracks of M's problem reused for M2's; ``notes`` say
+    which folded effects M2 adds."""
+    from lbdu_gtsam.model_dir import load_model
+
+    n_m = len(load_model(m_dir).calibration.effects)
+    added = [e.name for e in load_model(m2_dir).calibration.effects[n_m:]]
     from lbdu_gtsam.diagnose.innovations import _problem, tracks_digest
     from lbdu_gtsam.runner import evaluate, load_estimator
 
@@ -83,7 +88,9 @@ def vio_before_after(seq: Sequence, vo, m_dir: Path, m2_dir: Path,
     out = []
     for name in vo.estimators:
         entry: dict = {"sequence": seq.name, "estimator": name,
-                       "start_s": float(before.x0.t_ns - seq.t0_ns) * 1e-9, "seed": vo.seed}
+                       "start_s": float(before.x0.t_ns - seq.t0_ns) * 1e-9, "seed": vo.seed,
+                       "notes": {"model": "learned bias and noise: M, then M2",
+                                 "applied": added, "not_applied": []}}
         for side, problem in (("before", before), ("after", after)):
             res = load_estimator(name)(problem)
             entry[side] = {"metrics": evaluate(problem.seq, res),
