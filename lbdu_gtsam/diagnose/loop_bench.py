@@ -48,6 +48,7 @@ class CaseResult:
     effect: str | None
     planted: float
     ranked_first: str
+    planted_rank: int                  # 1-based rank of the planted effect (0: control)
     size_axes: tuple[float, ...]       # planted part of the estimate, per axis
     accepted: tuple[str, ...]
     ape_m: dict[str, float]            # under M on this copy
@@ -91,33 +92,38 @@ def run_case(seq: Sequence, name: str | None, value: float, m_dir: Path, work: P
     size: tuple[float, ...] = ()
     if name is not None and control_doc is not None:
         size = tuple((_estimate(d.json, name) - _estimate(control_doc, name)).tolist())
-    first = d.json["ranked_effects"][0]["name"] if d.json["ranked_effects"] else "none"
-    return CaseResult(name, value, first, size, tuple(d.json["accepted"]), ape["before"],
+    ranked = [r["name"] for r in d.json["ranked_effects"]]
+    first = ranked[0] if ranked else "none"
+    rank = ranked.index(name) + 1 if name in ranked else 0
+    return CaseResult(name, value, first, rank, size, tuple(d.json["accepted"]), ape["before"],
                       ape["after"]), d.json
 
 
 def table(control: CaseResult, cases: list[CaseResult]) -> tuple[list[str], bool]:
     """The pass/fail table (markdown) and whether every criterion passed."""
-    out = ["| case | ranked first | size (planted part, per axis) | rel. error | "
-           + " | ".join(f"{e} APE M clean / M planted / M2 planted m" for e in ESTIMATORS)
+    out = ["| case | ranked first (planted's rank) | size (planted part, per axis) | rel. error | "
+           + " | ".join(f"{e} APE m: M clean / M planted / M2 planted (vs M clean; vs M2 "
+                        "clean)" for e in ESTIMATORS)
            + " | pass |", "|---|---|---|---|" + "---|" * len(ESTIMATORS) + "---|"]
     ok_all = True
     for c in cases:
         rel = max(abs(v / c.planted - 1.0) for v in c.size_axes)
-        back = [abs(c.ape_m2[e] / control.ape_m[e] - 1.0) for e in ESTIMATORS]
+        back = [c.ape_m2[e] / control.ape_m[e] - 1.0 for e in ESTIMATORS]
         checks = [c.ranked_first == c.effect, rel <= SIZE_TOL,
-                  all(b <= APE_BACK_TOL for b in back)]
+                  all(abs(b) <= APE_BACK_TOL for b in back)]
         ok_all &= all(checks)
+        vs_loop = [c.ape_m2[e] / control.ape_m2[e] - 1.0 for e in ESTIMATORS]
         cells = [f"{control.ape_m[e]:.4f} / {c.ape_m[e]:.4f} / {c.ape_m2[e]:.4f} "
-                 f"({100 * b:+.1f} %)" for e, b in zip(ESTIMATORS, back)]
-        out.append(f"| {c.effect}={c.planted:g} | {c.ranked_first} "
+                 f"({100 * b:+.1f} %; {100 * x:+.1f} %)"
+                 for e, b, x in zip(ESTIMATORS, back, vs_loop)]
+        out.append(f"| {c.effect}={c.planted:g} | {c.ranked_first} ({c.planted_rank}) "
                    f"{'PASS' if checks[0] else 'FAIL'} | "
                    + ", ".join(f"{v:.4g}" for v in c.size_axes)
                    + f" | {100 * rel:.1f} % {'PASS' if checks[1] else 'FAIL'} | "
                    + " | ".join(cells) + f" {'PASS' if checks[2] else 'FAIL'} | "
                    + ("PASS" if all(checks) else "FAIL") + " |")
-    change = [abs(control.ape_m2[e] / control.ape_m[e] - 1.0) for e in ESTIMATORS]
-    ok_c = all(x < CONTROL_TOL for x in change)
+    change = [control.ape_m2[e] / control.ape_m[e] - 1.0 for e in ESTIMATORS]
+    ok_c = all(abs(x) < CONTROL_TOL for x in change)
     ok_all &= ok_c
     out.append(f"| control (unplanted; accepted: {', '.join(control.accepted) or 'none'}) | "
                f"{control.ranked_first} | – | – | "
