@@ -203,8 +203,7 @@ def test_planted_gyro_scale_loop_through_write_model(planted_run, tmp_path):
     assert "## The loop: M against M2" in (tmp_path / "d" / "report.md").read_text()
     # The unplanted reference: M on the clean simulation, the same second half.
     clean = load_sequence(root / "clean")
-    ref = loop._side(pipeline._split([clean], None).evaluate, ModelBinding(root / "m", "learned",
-                                                                          [clean]),
+    ref = loop._side([clean], None, ModelBinding(root / "m", "learned", [clean]),
                      pipeline.Options(candidates=()))
     for h, (b, a, r) in enumerate(zip(doc["before"]["open_loop"], doc["after"]["open_loop"],
                                       ref["open_loop"])):
@@ -244,3 +243,16 @@ def test_training_from_a_folded_model_continues_on_the_corrected_samples(euroc_r
     np.testing.assert_allclose(A2, A * (1.0 + s), rtol=0, atol=1e-7)
     np.testing.assert_allclose(refit.linear.c_g.detach().numpy(),
                                plain.linear.c_g.detach().numpy(), rtol=0, atol=1e-9)
+
+
+def test_failed_retrain_writes_no_model(tmp_path):
+    """--retrain needs M's training record; without one it is a DataError and, the
+    write being atomic, no M2 folder is left behind."""
+    from lbdu_gtsam.diagnose.fold import write_model
+    from lbdu_gtsam.errors import DataError
+
+    m = save_model(ImuModel(ModelConfig(dataset="euroc")), tmp_path / "m", {"stages": ["gyro"]})
+    with pytest.raises(DataError, match="--retrain needs a model from `lbdu train`"):
+        write_model(m, tmp_path / "m2", folded(("gyro_scale", [0.01, 0.0, 0.0])), retrain=True)
+    assert not (tmp_path / "m2").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]   # no temporary left either

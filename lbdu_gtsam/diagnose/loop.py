@@ -49,9 +49,12 @@ def whole_span_errors(seq: Sequence, binding: ModelBinding) -> dict:
             "ape_m": float(np.linalg.norm(wr.r[0, 6:])), "span_s": wr.duration_s}
 
 
-def _side(seqs: list[Sequence], binding: ModelBinding, opts: Options) -> dict:
-    """Residual statistics, effect tests and open-loop errors of ``seqs`` under ``binding``."""
-    seqs = [binding.calibrate(s) for s in seqs]
+def _side(data: list[Sequence], train: list[Sequence] | None, binding: ModelBinding,
+          opts: Options) -> dict:
+    """Residual statistics, effect tests and open-loop errors of the held-out part of raw
+    ``data`` under ``binding``. The whole sequences are calibrated, then split: a bias
+    ramp runs from the sequence's first sample, as where it was fitted."""
+    seqs = _split([binding.calibrate(s) for s in data], train).evaluate
     g = binding.gravity_mps2
     problem, sel = trace(seqs, opts, binding, g)
     bias = SegmentBias(problem, Selection(), opts.segment_s)
@@ -108,7 +111,7 @@ def compare(data: list[Sequence], train: list[Sequence] | None, before: ModelBin
     split = _split(data, train)
     doc = {"evaluated_on": split.evaluated, "before_model": str(m_dir),
            "after_model": str(m2_dir),
-           "before": _side(split.evaluate, before, opts), "after": _side(split.evaluate, after, opts)}
+           "before": _side(data, train, before, opts), "after": _side(data, train, after, opts)}
     if vo is None:
         doc["vio"] = "not run (no --vision)"
     elif after.mode != "learned":
