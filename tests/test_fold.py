@@ -7,7 +7,6 @@ M2 is never written over an existing folder; and one planted-effect loop runs
 through the CLI on simulated data.
 """
 
-import dataclasses
 import json
 
 import numpy as np

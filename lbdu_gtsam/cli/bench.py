@@ -23,8 +23,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--preset", default="cpu-quick", help="train: the training preset")
     p.add_argument("--steps", type=int, default=4, help="train: Adam steps per measured row")
-    p.add_argument("--seconds", type=float, default=None,
-                   help="loop: crop the sequence to its first S seconds (default: whole)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="loop: the sequence's first S s (default: whole)")
     p.set_defaults(func=run)
 
 

@@ -2,7 +2,7 @@
 learned model (the slow check of issue 14; not in CI).
 
 Each planted case copies the raw IMU of one EuRoC test sequence (``--data``, cropped
-to ``--seconds`` from its start, which EuRoC spends at rest) and plants one effect
+to ``--duration`` s from its start, which EuRoC spends at rest) and plants one effect
 with :mod:`lbdu_gtsam.effects`, declared nowhere: a 1 % gyro scale, a 5 ms IMU time
 offset, a 1e-3 rad/s per m/s^2 g-sensitivity. For each case (and the unplanted copy,
 the negative control):
@@ -143,7 +143,7 @@ def bench_loop(args: argparse.Namespace) -> int:
     if not data or not args.model:
         raise DataError("lbdu bench loop", "needs --data (a EuRoC test sequence folder) and "
                         "--model (a learned EuRoC model directory)")
-    seq = crop(load_sequence(data), args.seconds)
+    seq = crop(load_sequence(data), args.duration)
     vo = VisionOptions("simulate", ESTIMATORS, seed=0)
     with tempfile.TemporaryDirectory(prefix="lbdu-loop-") as work:
         control, control_doc = run_case(seq, None, 0.0, Path(args.model), Path(work), vo, None)
