@@ -13,6 +13,7 @@ BENCHES: dict[str, str] = {
     "train": "lbdu_gtsam.training.bench:bench_train",
     "models": "lbdu_gtsam.bench_models:bench_models",
     "smoother": "lbdu_gtsam.smoother.bench:bench",
+    "loop": "lbdu_gtsam.diagnose.loop_bench:bench_loop",
 }
 
 
@@ -26,7 +27,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="cpu-quick", help="train: the training preset")
     p.add_argument("--steps", type=int, default=4, help="train: Adam steps per measured row")
     p.add_argument("--duration", type=positive_float, metavar="S",
-                   help="msckf: the sequence's first S s (as `lbdu run --duration S`)")
+                   help="msckf, loop: the sequence's first S s (as `lbdu run --duration S`; "
+                   "default: whole)")
     p.add_argument("--repeats", type=positive_int, default=3,
                    help="msckf: bench and `lbdu run` runs, alternating (default 3)")
     p.set_defaults(func=run)
