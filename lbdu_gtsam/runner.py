@@ -41,7 +41,7 @@ from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, default_opt
 from lbdu_gtsam.health import assess
 from lbdu_gtsam.imu_gaps import ImuGapOptions
 from lbdu_gtsam.io.atomic import atomic_path, write_text
-from lbdu_gtsam.types import GRAVITY_MPS2, Sequence
+from lbdu_gtsam.types import Sequence
 
 if TYPE_CHECKING:   # the option structs import gtsam: not at ``lbdu --help``
     from lbdu_gtsam.options import EstimatorOptions
@@ -153,10 +153,6 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
     if cfg.model is not None and (cfg.bias, cfg.noise) != ("raw", "fixed"):
         from lbdu_gtsam.model_dir import check_domain
         check_domain(cfg.model, seq)
-    if model.gravity_mps2 != GRAVITY_MPS2:
-        raise DataError(cfg.model, f"the model folds gravity_magnitude (g = {model.gravity_mps2:.4f} "
-                        "m/s^2); the estimators integrate with 9.81 only",
-                        field="meta.calibration")
     tracks, notes = make_tracks(seq, cfg.vision, cfg.seed, cfg.distortion)
     options, end_ns = cfg.options, None
     T_file = notes.pop("T_BC_file", None)

@@ -30,7 +30,7 @@ from lbdu_gtsam.estimator import (Divergence, DivergenceKind, EstimationProblem,
 from lbdu_gtsam.imu_gaps import ImuGap, bridge_psd
 from lbdu_gtsam.integration import step_inputs, step_psd
 from lbdu_gtsam.msckf import update as upd
-from lbdu_gtsam.msckf.propagation import NB, V, integrate_nav, process_noise
+from lbdu_gtsam.msckf.propagation import NB, V, gravity_W, integrate_nav, process_noise
 from lbdu_gtsam.msckf.state import CLONE_DIM, MsckfState
 from lbdu_gtsam.progress import progress
 from lbdu_gtsam.types import seconds
@@ -157,8 +157,9 @@ class _Propagator:
             w, a = np.where(gap[:, None], w0, w), np.where(gap[:, None], a0, a)
             psd[gap] = bridge_psd(self.psd[ks_a[gap]])
         dR = so3.exp(w * h[:, None])
-        R, v, p = integrate_nav(st.R_WB, st.v_WB, st.p_WB, w, a, h, dR)
-        Phi = st.transition(R, v, p, w, a, np.asarray(Fs), h, dR)
+        g_W = gravity_W(self.model.gravity_mps2)   # a folded gravity_magnitude, else 9.81
+        R, v, p = integrate_nav(st.R_WB, st.v_WB, st.p_WB, w, a, h, dR, g_W)
+        Phi = st.transition(R, v, p, w, a, np.asarray(Fs), h, dR, g_W)
         Qd = process_noise(R[:-1], psd, self.walk, h)
         st.propagate_cov(Phi, Qd)
         st.R_WB, st.v_WB, st.p_WB, st.b = R[-1], v[-1], p[-1], np.asarray(b, dtype=float)

@@ -21,18 +21,24 @@ from lbdu_gtsam.types import GRAVITY_MPS2
 
 G_W = np.array([0.0, 0.0, -GRAVITY_MPS2])
 
+
+def gravity_W(gravity_mps2: float = GRAVITY_MPS2) -> np.ndarray:
+    """``g`` in the world frame (z up), m/s^2: a model's folded gravity magnitude."""
+    return np.array([0.0, 0.0, -gravity_mps2])
+
 # Error-state layout.
 TH, V, P, BG, BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 NB = 15
 
 
 def integrate_nav(R_WB: np.ndarray, v_WB: np.ndarray, p_WB: np.ndarray, w_B: np.ndarray,
-                  a_B: np.ndarray, dt_s: np.ndarray, dR: np.ndarray | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  a_B: np.ndarray, dt_s: np.ndarray, dR: np.ndarray | None = None,
+                  g_W: np.ndarray = G_W) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Integrate ``n`` steps from one state; returns ``R (n+1,3,3), v (n+1,3), p (n+1,3)``.
 
     ``w_B`` (n,3) rad/s and ``a_B`` (n,3) m/s^2 are bias-corrected, ``dt_s`` (n,) s;
-    ``dR``: the increments ``Exp(w_B dt_s)`` (n,3,3) when the caller has them.
+    ``dR``: the increments ``Exp(w_B dt_s)`` (n,3,3) when the caller has them; ``g_W``:
+    gravity (:func:`gravity_W`).
     """
     n = len(dt_s)
     dR = so3.exp(w_B * dt_s[:, None]) if dR is None else dR
@@ -40,7 +46,7 @@ def integrate_nav(R_WB: np.ndarray, v_WB: np.ndarray, p_WB: np.ndarray, w_B: np.
     R[0] = R_WB
     for j in range(n):
         R[j + 1] = R[j] @ dR[j]
-    acc_W = np.einsum("nij,nj->ni", R[:-1], a_B) + G_W
+    acc_W = np.einsum("nij,nj->ni", R[:-1], a_B) + g_W
     dt = dt_s[:, None]
     v = np.empty((n + 1, 3))
     v[0] = v_WB
@@ -103,7 +109,7 @@ def process_noise(R_WB: np.ndarray, noise_psd: np.ndarray, bias_walk_psd: np.nda
 
 def transition_fej(R_lin: np.ndarray, v_lin: np.ndarray, p_lin: np.ndarray, R_end: np.ndarray,
                    v_end: np.ndarray, p_end: np.ndarray, w_B: np.ndarray, a_B: np.ndarray,
-                   F_bb: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
+                   F_bb: np.ndarray, dt_s: np.ndarray, g_W: np.ndarray = G_W) -> np.ndarray:
     """First-estimate ``Phi`` (n,15,15) (OpenVINS' FEJ): :func:`transition` at the steps'
     first-estimate start ``R_lin (n,3,3), v_lin, p_lin (n,3)``, with its attitude column
     written through the state itself, as the propagated end ``R_end, v_end, p_end``
@@ -120,8 +126,8 @@ def transition_fej(R_lin: np.ndarray, v_lin: np.ndarray, p_lin: np.ndarray, R_en
     """
     Phi = transition(R_lin, w_B, a_B, F_bb, dt_s)
     dt = dt_s[:, None]
-    dv = v_end - v_lin - G_W * dt
-    dp = p_end - p_lin - v_lin * dt - 0.5 * G_W * dt * dt
+    dv = v_end - v_lin - g_W * dt
+    dp = p_end - p_lin - v_lin * dt - 0.5 * g_W * dt * dt
     Phi[:, TH, TH] = np.swapaxes(R_end, -1, -2) @ R_lin
     Phi[:, V, TH] = -so3.hat(dv) @ R_lin
     Phi[:, P, TH] = -so3.hat(dp) @ R_lin

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lbdu_gtsam import so3
-from lbdu_gtsam.msckf.propagation import NB, transition, transition_fej
+from lbdu_gtsam.msckf.propagation import G_W, NB, transition, transition_fej
 
 CLONE_DIM = 6
 _POSE = np.r_[0:3, 6:9]   # the IMU error's [dtheta, dp] rows
@@ -71,7 +71,7 @@ class MsckfState:
 
     def transition(self, R: np.ndarray, v: np.ndarray, p: np.ndarray, w_B: np.ndarray,
                    a_B: np.ndarray, F_bb: np.ndarray, dt_s: np.ndarray,
-                   dR: np.ndarray | None = None) -> np.ndarray:
+                   dR: np.ndarray | None = None, g_W: np.ndarray = G_W) -> np.ndarray:
         """``Phi`` (n,15,15) of the steps from the current mean whose propagated means are
         ``R (n+1,3,3), v, p (n+1,3)`` (``integrate_nav``): at the first estimates with
         ``fej`` (the first step's start is the IMU's, each later one's the propagated mean,
@@ -83,7 +83,7 @@ class MsckfState:
         start = (np.concatenate([R0[None], R[1:-1]]), np.concatenate([v0[None], v[1:-1]]),
                  np.concatenate([p0[None], p[1:-1]]))
         self.fej_nav = (R[-1].copy(), v[-1].copy(), p[-1].copy())
-        return transition_fej(*start, R[1:], v[1:], p[1:], w_B, a_B, F_bb, dt_s)
+        return transition_fej(*start, R[1:], v[1:], p[1:], w_B, a_B, F_bb, dt_s, g_W)
 
     def linearization_poses(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Clone poses ``(R_WB, p_WB)`` at window positions ``idx`` at which the feature

@@ -178,7 +178,7 @@ class ImuLink:
         self.bridged = bool(gap.any())
         if mode == "learned":
             self.interval = ImuInterval(model, t_i_ns, t_j_ns, b_i_ga, reroll_threshold=(
-                opts.reroll_gyro_radps, opts.reroll_accel_mps2))
+                opts.reroll_gyro_radps, opts.reroll_accel_mps2), gravity_mps2=model.gravity_mps2)
             self.factors = [learned_imu_factor(self.interval, X(i), V(i), X(j), V(j), B(i)),
                             neural_bias_factor(self.interval, B(i), B(j))]
             return
@@ -186,7 +186,8 @@ class ImuLink:
         psd[gap] = bridge_psd(model.noise_psd[seg.k[gap]])   # a gap holds its sample
         scheme = model.integration
         if mode == "native":
-            self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga, params=imu_params(),
+            self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga,
+                                    params=imu_params(model.gravity_mps2),
                                     integration=scheme, hold=gap)
             walk = gtsam.noiseModel.Diagonal.Variances(
                 to_gtsam_order(model.bias_walk_psd) * seg.duration_s)
@@ -195,7 +196,8 @@ class ImuLink:
                                                             gtsam.imuBias.ConstantBias(), walk)]
         else:
             self.pim = preintegrate(model.imu, seg, psd, bias_hat_ga=b_i_ga,
-                                    params=combined_params(model.bias_walk_psd),
+                                    params=combined_params(model.bias_walk_psd,
+                                                           model.gravity_mps2),
                                     integration=scheme, hold=gap)
             self.factors = [gtsam.CombinedImuFactor(X(i), V(i), X(j), V(j), B(i), B(j), self.pim)]
 
@@ -218,7 +220,7 @@ class ImuLink:
         m = self.model
         seg = imu_segments(m.imu.t_ns, self.t_i_ns, self.t_j_ns)
         pim = preintegrate(m.imu, seg, interval_psd(m.noise_psd[seg.samples], m.integration),
-                           bias_hat_ga=from_gtsam_bias(b_i), params=imu_params(),
+                           bias_hat_ga=from_gtsam_bias(b_i), params=imu_params(m.gravity_mps2),
                            integration=m.integration)
         return pim.predict(nav_i, b_i), b_i
 
