@@ -189,10 +189,10 @@ def fix_before_after(seq: Sequence, calib: ImuCalibration, vo: VisionOptions,
     The after problem is the before one with the corrected samples, the model bound
     to them and the initial bias the runner's rule gives on them; the tracks (the very
     object) and the options (end stamp, extrinsics) are the before problem's, so the
-    two runs differ in the IMU alone. ``gravity_magnitude`` is not a sample term and
-    the estimators' gravity is fixed: it is left out (listed in ``not_applied``)."""
+    two runs differ in the IMU alone. ``gravity_magnitude`` is not a sample term: this
+    after-the-fact fix leaves it out (listed in ``not_applied``); a model written with
+    ``--write-model`` carries it to the estimators."""
     from lbdu_gtsam.diagnose.pipeline import with_imu
-    from lbdu_gtsam.runner import evaluate, load_estimator
 
     before, _ = _problem(seq, vo, model_dir, mode, start_ns)
     if before.tracks is None:
@@ -204,6 +204,15 @@ def fix_before_after(seq: Sequence, calib: ImuCalibration, vo: VisionOptions,
     notes = {"model": _model_note(mode),
              "applied": [n for n, _ in calib.terms if n != GRAVITY_TERM],
              "not_applied": [n for n, _ in calib.terms if n == GRAVITY_TERM]}
+    return run_before_after(seq, vo, before, after, notes)
+
+
+def run_before_after(seq: Sequence, vo: VisionOptions, before, after, notes: dict
+                     ) -> list[dict]:
+    """Each estimator of ``vo`` on the ``before`` and ``after`` problems (the same tracks):
+    their metrics, spans and the tracks' SHA-1, with ``notes`` on what differs."""
+    from lbdu_gtsam.runner import evaluate, load_estimator
+
     out = []
     for name in vo.estimators:
         entry: dict = {"sequence": seq.name, "estimator": name,

@@ -81,26 +81,14 @@ def vio_before_after(seq: Sequence, vo, m_dir: Path, m2_dir: Path,
 
     n_m = len(load_model(m_dir).calibration.effects)
     added = [e.name for e in load_model(m2_dir).calibration.effects[n_m:]]
-    from lbdu_gtsam.diagnose.innovations import _problem, tracks_digest
-    from lbdu_gtsam.runner import evaluate, load_estimator
+    from lbdu_gtsam.diagnose.innovations import _problem, run_before_after
 
     before, _ = _problem(seq, vo, m_dir, "learned", start_ns)
     after, _ = _problem(seq, dataclasses.replace(vo, vision="none"), m2_dir, "learned", start_ns)
     after = dataclasses.replace(after, tracks=before.tracks, options=before.options,
                                 end_ns=before.end_ns)
-    out = []
-    for name in vo.estimators:
-        entry: dict = {"sequence": seq.name, "estimator": name,
-                       "start_s": float(before.x0.t_ns - seq.t0_ns) * 1e-9, "seed": vo.seed,
-                       "notes": {"model": "learned bias and noise: M, then M2",
-                                 "applied": added, "not_applied": []}}
-        for side, problem in (("before", before), ("after", after)):
-            res = load_estimator(name)(problem)
-            entry[side] = {"metrics": evaluate(problem.seq, res),
-                           "span_s": res.span_s(problem.x0.t_ns),
-                           "tracks_sha1": tracks_digest(problem.tracks)}
-        out.append(entry)
-    return out
+    notes = {"model": "learned bias and noise: M, then M2", "applied": added, "not_applied": []}
+    return run_before_after(seq, vo, before, after, notes)
 
 
 def compare(data: list[Sequence], train: list[Sequence] | None, before: ModelBinding,
