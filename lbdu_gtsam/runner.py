@@ -24,6 +24,7 @@ stderr. A diverged run still writes every output; ``lbdu run`` then exits
 from __future__ import annotations
 
 import dataclasses
+import gc
 import importlib
 import json
 import time
@@ -228,6 +229,9 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     problem, notes = build_problem(cfg, seq)
     t_build = time.perf_counter() - t0
     estimator = load_estimator(cfg.estimator)
+    # What exists now (the sequence, the tracks, the loaded modules) lives for the whole
+    # run: keep the cyclic GC from traversing it again at every full collection.
+    gc.freeze()
     t1, cpu1 = time.perf_counter(), time.process_time()
     result = estimator(problem)
     t_run, cpu_run = time.perf_counter() - t1, time.process_time() - cpu1

@@ -22,6 +22,7 @@ less than the wall clock).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import statistics
@@ -104,6 +105,7 @@ def _learned_model(model_dir: Path | None):
 
 
 def _time_filter(run_msckf, problem, bind_s: float) -> FilterTiming:
+    gc.freeze()   # as lbdu run does before its estimator (lbdu_gtsam.runner.run)
     cpu0 = time.process_time()
     res = run_msckf(problem)
     cpu = time.process_time() - cpu0
