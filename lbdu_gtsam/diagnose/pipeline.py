@@ -62,7 +62,7 @@ class Options:
     segment_s: float = 20.0
     alpha: float = 0.01
     max_effects: int = 3
-    stat_windows_s: tuple[float, ...] = (0.1, 0.5, 1.0, 2.0, 5.0)
+    stat_windows_s: tuple[float, ...] = (0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
     horizons_s: tuple[float, ...] = (1.0, 5.0)
     candidates: tuple[str, ...] | None = None
 
@@ -197,15 +197,24 @@ def residual_statistics(seqs: list[Sequence], window_s: float, bias: SegmentBias
     return out
 
 
-def claims(st: dict) -> list[str]:
-    """Plain sentences on the model's noise and bias claims at one window length."""
+CLAIM_WINDOWS_S = (0.2, 1.0, 5.0)  # the horizons a noise claim must hold at
+
+
+def claims(stats: list[dict]) -> list[str]:
+    """Plain sentences on the model's claims: its gyro and accel noise at each window of
+    ``stats`` (:func:`residual_statistics`, one per window length) whose length is in
+    :data:`CLAIM_WINDOWS_S`, and its two bias walks (segment steps: one test, whatever
+    the window)."""
     def line(what: str, d: dict) -> str:
         return (f"{what}: {d['verdict']} (chi2/dof = {d['chi2_per_dof']:.2f}, dof = {d['dof']}, "
                 f"p = {d['p']:.2g})")
-    return [line(f"gyro noise claim ({st['window_s']:g} s windows, e_R)", st["blocks"]["R"]),
-            line(f"accel noise claim ({st['window_s']:g} s windows, e_v)", st["blocks"]["v"]),
-            line("gyro bias-walk claim (segment-to-segment bias steps)", st["gyro_walk"]),
-            line("accel bias-walk claim (segment-to-segment bias steps)", st["accel_walk"])]
+    at = [st for st in stats if st["window_s"] in CLAIM_WINDOWS_S]
+    out = [line(f"{sensor} noise claim ({st['window_s']:g} s windows, {row})", st["blocks"][b])
+           for sensor, row, b in (("gyro", "e_R", "R"), ("accel", "e_v", "v")) for st in at]
+    walk = stats[0]
+    return out + [line("gyro bias-walk claim (segment-to-segment bias steps)", walk["gyro_walk"]),
+                  line("accel bias-walk claim (segment-to-segment bias steps)",
+                       walk["accel_walk"])]
 
 
 def _effect_rows(tests, accepted: set[str]) -> list[dict]:
@@ -257,7 +266,6 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
     bias_data = SegmentBias(problem, Selection(), opts.segment_s)
     st_before = [residual_statistics(data, w, bias_data, model, gravity)
                  for w in opts.stat_windows_s]
-    st_trace = residual_statistics(data, opts.trace_window_s, bias_data, model, gravity)
     doc = {
         "data": [s.name for s in data], "train": [s.name for s in train] if train else [],
         "model": model_name, "options": dataclasses.asdict(opts),
@@ -274,7 +282,7 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
         "before_after_open_loop": before_after,
         "after_fix_remaining": _effect_rows(after_tests, set()),
         "statistics": st_before,
-        "claims": claims(st_trace),
+        "claims": claims(st_before),
         "vio": "not run (no --vision): open-loop IMU integration only",
         "before_after_vio": "not run (no --vision)",
     }
