@@ -3,7 +3,6 @@ model reproducing the open-loop number recorded when it was shipped."""
 
 import hashlib
 import json
-import shutil
 
 import pytest
 
