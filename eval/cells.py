@@ -234,7 +234,7 @@ def run_openloop_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
     the ground-truth start; the position entries are None without strapdown."""
     from lbdu_gtsam.io.asl import load_sequence
     from lbdu_gtsam.model_dir import load_model, resolve_integration
-    from lbdu_gtsam.training.openloop import corrected_imu, gravity_of, open_loop
+    from lbdu_gtsam.training.openloop import integrate_mode
 
     info = ctx["sequences"][cell.sequence]
     seq = load_sequence(info["path"])
@@ -242,11 +242,10 @@ def run_openloop_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
     own = models.get(seq.dataset, models.get("*"))
     path = own if cell.bias in ("linear", "learned") else None
     model = load_model(path) if path else None
-    w, a = corrected_imu(seq, cell.bias, model)
-    # Strapdown needs the GT velocity at the start (TUM-VI's mocap has none): gyro only there.
-    res = open_loop(seq, w, a, full=seq.gt.v_WB is not None,
-                    integration=resolve_integration(ctx.get("integration"), own),
-                    gravity_mps2=gravity_of(cell.bias, model))
+    # Strapdown needs the GT velocity at the start (TUM-VI's mocap has none): gyro only
+    # there. Every mode integrates by the dataset's model's scheme, the raw ones too.
+    res, _ = integrate_mode(seq, cell.bias, model, full=seq.gt.v_WB is not None,
+                            integration=resolve_integration(ctx.get("integration"), own))
     _save_series(cell_dir, {k: res[k] for k in ("t_s", "aoe_deg", "pos_err_m") if k in res})
     keys = ("aoe_mean_deg", "aoe_max_deg", "aoe_rms_deg", "pos_mean_m", "pos_max_m",
             "vel_mean_mps")

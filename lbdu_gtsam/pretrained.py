@@ -80,11 +80,10 @@ def open_loop_number(model_dir: Path, seq_dir: Path) -> dict:
     ``lbdu integrate --mode learned`` on ``seq_dir``."""
     from lbdu_gtsam.io.asl import load_sequence
     from lbdu_gtsam.model_dir import load_model
-    from lbdu_gtsam.training.openloop import corrected_imu, open_loop
+    from lbdu_gtsam.training.openloop import integrate_mode
 
     seq = load_sequence(seq_dir)
-    w, a = corrected_imu(seq, "learned", load_model(model_dir))
-    res = open_loop(seq, w, a)
+    res, _ = integrate_mode(seq, "learned", load_model(model_dir))
     return {"sequence": seq.name, "mode": "learned", "aoe_mean_deg": float(res["aoe_mean_deg"]),
             "aoe_max_deg": float(res["aoe_max_deg"])}
 

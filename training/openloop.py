@@ -70,6 +70,21 @@ def corrected_imu(seq: Sequence, mode: str, model=None) -> tuple[np.ndarray, np.
     return m.gyro_radps - b[:, :3], m.accel_mps2 - b[:, 3:]
 
 
+def integrate_mode(seq: Sequence, mode: str, model=None, *, full: bool = False,
+                   max_imu_gap_s: float | None = None,
+                   integration: Integration | str | None = None) -> tuple[dict, Integration]:
+    """``lbdu integrate``: ``mode``'s corrected samples (:func:`corrected_imu`) integrated
+    open loop (:func:`open_loop`) by ``integration`` (None: the model's scheme,
+    :func:`~lbdu_gtsam.model_dir.resolve_integration`) with the mode's gravity
+    (:func:`gravity_of`); returns the result and the scheme used."""
+    from lbdu_gtsam.model_dir import resolve_integration
+
+    scheme = resolve_integration(integration, model)
+    w, a = corrected_imu(seq, mode, model)
+    return open_loop(seq, w, a, full=full, max_imu_gap_s=max_imu_gap_s, integration=scheme,
+                     gravity_mps2=gravity_of(mode, model)), scheme
+
+
 def open_loop(seq: Sequence, w: np.ndarray, a: np.ndarray, full: bool = False,
               max_imu_gap_s: float | None = None,
               integration: Integration = Integration.MIDPOINT,

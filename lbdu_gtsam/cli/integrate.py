@@ -27,17 +27,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from lbdu_gtsam.io.asl import load_sequence
-    from lbdu_gtsam.model_dir import check_domain, load_model, resolve_integration
-    from lbdu_gtsam.training.openloop import corrected_imu, gravity_of, open_loop
+    from lbdu_gtsam.model_dir import check_domain, load_model
+    from lbdu_gtsam.training.openloop import integrate_mode
 
     seq = load_sequence(args.data)
     model = load_model(args.model) if args.model else None
     if model is not None and args.mode in ("linear", "learned"):
         check_domain(args.model, seq)
-    w, a = corrected_imu(seq, args.mode, model)
-    scheme = resolve_integration(args.integration, model)
-    res = open_loop(seq, w, a, full=args.full, max_imu_gap_s=args.max_imu_gap,
-                    integration=scheme, gravity_mps2=gravity_of(args.mode, model))
+    res, scheme = integrate_mode(seq, args.mode, model, full=args.full,
+                                 max_imu_gap_s=args.max_imu_gap, integration=args.integration)
     summary = {k: v for k, v in res.items() if not hasattr(v, "shape")}
     summary["mode"], summary["integration"] = args.mode, scheme.value
     if args.json:

@@ -188,8 +188,9 @@ def _print_filter_table(benches: list[dict]) -> None:
     print(f"{'bind (once)':<16}{raw['bind_s']:>10.2f}{lrn['bind_s']:>10.2f}{'':>8}")
     print(f"{'CPU time':<16}{raw['cpu_s']:>10.2f}{lrn['cpu_s']:>10.2f}"
           f"{lrn['cpu_s'] / raw['cpu_s']:>8.2f}")
-    for key, label in (("total", "x real (wall)"), ("cpu_s", "x real (CPU)")):
-        fr, fl = raw["span_s"] / raw[key], lrn["span_s"] / lrn[key]
+    r_t, l_t = FilterTiming(**raw), FilterTiming(**lrn)
+    for label, fr, fl in (("x real (wall)", r_t.realtime_factor, l_t.realtime_factor),
+                          ("x real (CPU)", r_t.realtime_factor_cpu, l_t.realtime_factor_cpu)):
         print(f"{label:<16}{fr:>9.1f}x{fl:>9.1f}x{fl / fr:>8.2f}")
     print(f"learned adds {100 * (lrn['total'] / raw['total'] - 1):.0f}% filter wall time, "
           f"{100 * (lrn['cpu_s'] / raw['cpu_s'] - 1):.0f}% CPU time "
