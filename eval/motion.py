@@ -72,16 +72,18 @@ class LearnedOutputs:
 
 
 def learned_outputs(model, seq: Sequence) -> LearnedOutputs:
-    """Roll the bias ODE from the estimators' ``b0`` as ``lbdu integrate`` does, and
-    evaluate its rate and the noise net at every sample."""
-    from lbdu_gtsam.imu_model import LearnedBiasDynamics, learned_noise_psd, ode_measurements
+    """Roll the bias ODE from the estimators' ``b0`` as ``lbdu integrate`` does (on the
+    model's fixed calibration of the samples), and evaluate its rate and the noise net
+    at every sample."""
+    from lbdu_gtsam.imu_model import (LearnedBiasDynamics, calibrated_imu, learned_noise_psd,
+                                      ode_measurements)
     from lbdu_gtsam.training.data import initial_bias
 
-    meas = ode_measurements(model, seq.imu)
-    dyn = LearnedBiasDynamics(model, seq.imu)
-    b = dyn.trajectory(initial_bias(meas, seq.dataset))
+    imu = calibrated_imu(model, seq.imu)
+    dyn = LearnedBiasDynamics(model, imu)
+    b = dyn.trajectory(initial_bias(ode_measurements(model, imu), seq.dataset))
     db_dt = np.stack([dyn.rate(k, b[k], jac=False)[0] for k in range(len(b))])
-    return LearnedOutputs(b, db_dt, np.log(learned_noise_psd(model, seq.imu)))
+    return LearnedOutputs(b, db_dt, np.log(learned_noise_psd(model, imu)))
 
 
 def window_means(x: np.ndarray, t_ns: np.ndarray, window_s: float = WINDOW_S) -> np.ndarray:
