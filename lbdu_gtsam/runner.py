@@ -29,9 +29,10 @@ import importlib
 import json
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 
@@ -186,6 +187,19 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
     return EstimationProblem(seq, model, tracks, x0, options, end_ns, gaps), notes
 
 
+@contextmanager
+def frozen_heap() -> Iterator[None]:
+    """Run the block with what exists now (the sequence, the tracks, the loaded modules)
+    out of the cyclic GC's reach: it lives through an estimator's run, and its full
+    collections would traverse it again and again (about 10 % of an MSCKF run). Given
+    back on exit, so a long-lived process (an experiment worker) still collects it."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
+
+
 def evaluate(seq: Sequence, result: EstimatorResult) -> dict:
     """APE/AOE/RPE/ROE of the estimate against ``seq.gt`` (``lbdu_gtsam.eval.metrics``)."""
     from lbdu_gtsam.eval.metrics import coverage
@@ -229,12 +243,10 @@ def run(cfg: RunConfig, out_dir: str | Path, seq: Sequence | None = None
     problem, notes = build_problem(cfg, seq)
     t_build = time.perf_counter() - t0
     estimator = load_estimator(cfg.estimator)
-    # What exists now (the sequence, the tracks, the loaded modules) lives for the whole
-    # run: keep the cyclic GC from traversing it again at every full collection.
-    gc.freeze()
-    t1, cpu1 = time.perf_counter(), time.process_time()
-    result = estimator(problem)
-    t_run, cpu_run = time.perf_counter() - t1, time.process_time() - cpu1
+    with frozen_heap():
+        t1, cpu1 = time.perf_counter(), time.process_time()
+        result = estimator(problem)
+        t_run, cpu_run = time.perf_counter() - t1, time.process_time() - cpu1
     if len(result.t_ns) == 0:
         if result.stopped is not None:
             raise DataError(cfg.estimator, f"stopped before its first estimate: {result.stopped}")

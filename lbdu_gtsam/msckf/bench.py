@@ -22,7 +22,6 @@ less than the wall clock).
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import os
 import statistics
@@ -105,10 +104,12 @@ def _learned_model(model_dir: Path | None):
 
 
 def _time_filter(run_msckf, problem, bind_s: float) -> FilterTiming:
-    gc.freeze()   # as lbdu run does before its estimator (lbdu_gtsam.runner.run)
-    cpu0 = time.process_time()
-    res = run_msckf(problem)
-    cpu = time.process_time() - cpu0
+    from lbdu_gtsam.runner import frozen_heap
+
+    with frozen_heap():   # as lbdu run runs its estimator
+        cpu0 = time.process_time()
+        res = run_msckf(problem)
+        cpu = time.process_time() - cpu0
     t = res.timing_s
     return FilterTiming(res.span_s(problem.x0.t_ns), bind_s, t["propagation"], t["bias_model"],
                         t["update"], t["total"], cpu, int(res.diagnostics["features_used"]))
