@@ -233,6 +233,17 @@ def learned_noise_psd(model: "ImuModel", imu: ImuSamples) -> np.ndarray:
         return np.exp(model.noise(u).double().numpy())
 
 
+def learned_walk_psd(model: "ImuModel") -> np.ndarray | None:
+    """(6,) the bias-walk densities squared that the multi-horizon stage 3 learned, or
+    None for a model without them (trained before it, or by the paper's stage 3)."""
+    import torch
+
+    if not model.noise.has_walk:
+        return None
+    with torch.no_grad():
+        return model.noise.walk_psd().double().numpy()
+
+
 def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = "raw",
          noise: str = "fixed", noise_params: ImuNoise,
          integration: Integration | None = None) -> BoundImuModel:
@@ -244,7 +255,8 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
     model directory (``lbdu train``) or a loaded :class:`~lbdu_gtsam.models.ImuModel`
     (for 'tuned' one with a ``tuned_noise`` attribute); it may be None only for 'raw' +
     'fixed'. The bias diffusion is the datasheet value except with 'tuned', whose walk
-    densities it is. With the learned bias, the bound ``imu`` is :func:`ode_measurements`
+    densities it is, and with 'learned' for a model that learned its walk
+    (:func:`learned_walk_psd`). With the learned bias, the bound ``imu`` is :func:`ode_measurements`
     (the ODE still reads the raw samples' spline). ``integration``: the estimators'
     scheme; None: the model's (midpoint without a model), and one that contradicts the
     model's warns (:func:`~lbdu_gtsam.model_dir.resolve_integration`). Whenever the
@@ -271,7 +283,8 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
     else:
         psd = (learned_noise_psd(model, imu) if noise == "learned"
                else fixed_noise_psd(noise_params, len(imu)))
-        walk = bias_walk_psd(noise_params)
+        walk = learned_walk_psd(model) if noise == "learned" else None
+        walk = bias_walk_psd(noise_params) if walk is None else walk
     meas = ode_measurements(model, imu) if bias == "learned" else imu
     return BoundImuModel(meas, dyn, psd, walk, integration, model.calibration.gravity_mps2)
 

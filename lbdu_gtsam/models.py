@@ -20,7 +20,15 @@ causal spline slopes ``u'`` (:func:`lbdu_gtsam.spline.knot_slopes`), stacked as
   untrained model is the fixed-noise model. With ``noise_stride`` s > 1 the net runs
   at every s-th sample of a sequence (k = 0, s, 2s, ...) and sample ``k`` takes the
   densities of its anchor ``k - k mod s``, which is still causal; training and the
-  estimators' binding use the same anchors.
+  estimators' binding use the same anchors. A model trained by the multi-horizon
+  stage 3 (``ModelConfig.walk_log_psd0`` set) also holds the constants that stage
+  fits beside the per-sample densities: the bias-walk densities ``walk_psd()``
+  (floored at ``walk_log_psd0``, the datasheet's; the estimators' bias diffusion)
+  and the variance of the bias rollout's start error ``b0_var()`` (training only).
+  Its white densities are floored at the datasheet's too: without the floor the
+  fit on EuRoC's train split put the accel y density at 2e-4 of the datasheet (the
+  ground truth's velocity noise explaining the short windows), and the held-out
+  diagnosis found it overconfident (accel chi2/dof 1190 at 0.2 s).
 - :class:`LinearCalib`: ``w = A_g w~ + c_g``, ``a = A_a a~ + c_a`` (the paper's
   "Linear" baseline).
 
@@ -74,6 +82,10 @@ class ModelConfig:
     # The integration scheme it was trained with (lbdu_gtsam.integration); a config
     # from before the field was trained with the zero-order hold: from_json reads 'zoh'.
     integration: Integration = Integration.MIDPOINT
+    # log of the datasheet bias-walk densities squared (gyro x3, accel x3): set, the
+    # uncertainty net holds learned walk densities floored there (multi-horizon stage
+    # 3); None (every directory saved before it): the estimators use the datasheet's.
+    walk_log_psd0: list[float] | None = None
 
     def __post_init__(self) -> None:
         # config.json holds the word: it becomes the Enum here (a bad one: DataError).
@@ -277,6 +289,10 @@ class UncertaintyNet(nn.Module):
             nn.init.zeros_(dec[2].bias)
         # The decoders predict the offset from the datasheet log-density.
         self.register_buffer("log_psd0", _f64(cfg.noise_log_psd0))
+        if cfg.walk_log_psd0 is not None:
+            self.register_buffer("log_walk_floor", _f64(cfg.walk_log_psd0))
+            self.log_walk = nn.Parameter(_f64(cfg.walk_log_psd0))
+            self.log_b0_var = nn.Parameter(torch.zeros(6, dtype=torch.float64))
         self.register_buffer("u_mean", _f64(cfg.in_mean[:6]))
         self.register_buffer("u_std", _f64(cfg.in_std[:6]))
 
@@ -291,7 +307,22 @@ class UncertaintyNet(nn.Module):
         _, h = _call_in(self.gru, dt, x)
         h = h[-1]
         out = torch.cat([_call_in(self.d_g, dt, h), _call_in(self.d_a, dt, h)], -1)
-        return out.to(windows.dtype) + self.log_psd0
+        log_psd = out.to(windows.dtype) + self.log_psd0
+        # The multi-horizon model's densities are floored at the datasheet's (module doc).
+        return torch.maximum(log_psd, self.log_psd0) if self.has_walk else log_psd
+
+    @property
+    def has_walk(self) -> bool:
+        return hasattr(self, "log_walk")
+
+    def walk_psd(self) -> torch.Tensor:
+        """(6,) bias-walk densities squared, (rad/s^2)^2/Hz then (m/s^3)^2/Hz, at or above
+        the datasheet's (module doc)."""
+        return torch.exp(torch.maximum(self.log_walk, self.log_walk_floor))
+
+    def b0_var(self) -> torch.Tensor:
+        """(6,) variance of the bias rollout's start error, (rad/s)^2 then (m/s^2)^2."""
+        return torch.exp(self.log_b0_var)
 
     def windows(self, u: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Causal windows ending at samples ``k`` (any shape) of one sequence ``u`` (N, 6);

@@ -4,8 +4,11 @@ propagation; its minimizer against planted densities at rest and along a simulat
 trajectory."""
 
 import numpy as np
+import pytest
 import torch
 
+from lbdu_gtsam.choices import Integration
+from lbdu_gtsam.integration import interval_psd
 from lbdu_gtsam.preintegration import preintegrate
 from lbdu_gtsam.training import horizons as hz
 from lbdu_gtsam.types import GRAVITY_MPS2
@@ -148,3 +151,47 @@ def test_fit_recovers_planted_densities_along_a_simulated_flight():
     sets = _sim_sets(110.0, 3)
     theta0 = np.r_[PLANTED["white"] / 10, PLANTED["walk"] * 10, PLANTED["b0"] / 10, GT_VAR * 10]
     _check_recovered(hz.fit_variances(sets, theta0))
+
+
+@pytest.mark.parametrize("scheme", list(Integration))
+def test_block_basis_equals_per_sample_propagation(scheme):
+    """Densities held per block (the net's stride, blocks not aligned to the window):
+    ``white . psd_blocks`` equals preintegration's own 9-state covariance with the
+    per-step densities ``step_psd`` mixes from the samples' blocks."""
+    M, n, nb = 3, 37, 6
+    w, a, dt = _motion(M, n, 3)
+    g = torch.Generator().manual_seed(4)
+    block = (torch.arange(n + 1) + 3).div(8, rounding_mode="floor").expand(M, n + 1).clone()
+    block[1] = (torch.arange(n + 1) + 5).div(8, rounding_mode="floor")
+    psd_blocks = torch.exp(torch.randn(M, nb, 6, generator=g, dtype=torch.float64) - 10)
+    basis, white = hz.block_basis(w, a, dt, block, nb, scheme)
+    assert torch.count_nonzero(basis[..., hz.WHITE]) == 0
+    cov = torch.einsum("mcbj,mbj->mc", white, psd_blocks).view(M, 9, 9)
+    sample_psd = torch.take_along_dim(psd_blocks, block[..., None], 1)       # (M, n+1, 6)
+    pre = preintegrate(w, a, dt, interval_psd(sample_psd, scheme), scan=False)
+    torch.testing.assert_close(cov, pre.cov[:, -1], rtol=1e-9, atol=1e-20)
+    # the rest of the basis is covariance_basis' own
+    th = _theta(walk=1e-8, b0=1e-6, gt=1e-7)
+    torch.testing.assert_close(basis @ th, hz.covariance_basis(w, a, dt) @ th, rtol=1e-12, atol=0)
+
+
+def test_net_nll_with_constant_densities_is_the_constant_nll():
+    """The net's multi-horizon NLL at a density constant over samples equals
+    :func:`multi_horizon_nll` of the constants, decoupled blocks summed."""
+    M, n, nb = 4, 40, 5
+    w, a, dt = _motion(M, n, 5)
+    rng = np.random.default_rng(0)
+    e = torch.as_tensor(rng.standard_normal((M, 9)) * 1e-3)
+    valid = torch.ones(M, dtype=torch.float64)
+    block = torch.arange(n + 1).div(9, rounding_mode="floor").expand(M, n + 1)
+    basis, white = hz.block_basis(w, a, dt, block, nb, Integration.MIDPOINT)
+    bs = hz.BlockHorizonSet(0.2, e, white.float(), basis, valid, np.zeros(M, int),
+                            torch.zeros(M, nb, dtype=torch.long))
+    cs = hz.HorizonSet(0.2, e, hz.covariance_basis(w, a, dt), valid)
+    log_theta = torch.log(_theta(white=torch.tensor([1e-6] * 3 + [1e-4] * 3, dtype=torch.float64),
+                                 walk=1e-8, b0=1e-6, gt=1e-7))
+    lp = log_theta[hz.WHITE].expand(M, nb, 6)
+    net = hz.net_horizon_nll([bs], [torch.arange(M)], [lp], log_theta)
+    const = (hz.multi_horizon_nll([cs], log_theta, slice(0, 3))
+             + hz.multi_horizon_nll([cs], log_theta, slice(3, 9)))
+    torch.testing.assert_close(net, const, rtol=1e-6, atol=0)  # float32 white columns

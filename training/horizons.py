@@ -31,12 +31,15 @@ variances but do not move them (:func:`fit_variances`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from lbdu_gtsam import torch_so3
+from lbdu_gtsam.choices import Integration
+from lbdu_gtsam.integration import step_psd
 from lbdu_gtsam.preintegration import preintegrate
 from lbdu_gtsam.training.losses import window_residuals
 
@@ -102,11 +105,14 @@ def bias_error_transition(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor
     return A, B
 
 
-def covariance_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+def covariance_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
+                     white_sink: Callable[[int, torch.Tensor], None] | None = None
+                     ) -> torch.Tensor:
     """(M, 9, 9, 27) ``basis`` of the end covariances (module doc): backward over the
     samples, ``Psi = Phi(N, k)[:9] = [P, Pb]``, each noise's column through it times its
     transpose. With the block form of ``A15``, ``Psi A15 = [P A_k, P B_k + Pb]``: nothing
-    15x15 is stored."""
+    15x15 is stored. ``white_sink(k, X)``, when given, receives step k's white-noise
+    columns ``X`` (M, 9, 9, 6) instead of the WHITE columns (:func:`block_basis`)."""
     R, E, Jr = _transition_terms(w, a, dt)
     M, N = w.shape[:2]
     P = torch.eye(9, dtype=w.dtype).repeat(M, 1, 1)
@@ -119,7 +125,10 @@ def covariance_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor) -> torc
         A, B = _step(R[:, k], E[:, k], Jr[:, k], a[:, k], dt[:, k])
         h = dt[:, k, None, None, None]
         U = P @ B
-        basis[..., WHITE] += outer(U) / h
+        if white_sink is None:
+            basis[..., WHITE] += outer(U) / h
+        else:
+            white_sink(k, outer(U) / h)
         basis[..., WALK] += outer(Pb) * h
         P, Pb = P @ A, Pb + U
     basis[..., B0] = outer(Pb)
@@ -128,16 +137,53 @@ def covariance_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor) -> torc
     return basis
 
 
+def block_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, block: torch.Tensor,
+                n_blocks: int, scheme: Integration) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`covariance_basis` for densities held per block of samples (the
+    uncertainty net's stride): ``block`` (M, N+1) the block of each sample. Returns the
+    basis (its WHITE columns zero) and ``white`` (M, 81, n_blocks, 6), so that the end
+    covariance is ``white . psd_blocks + basis . theta``. A step's density is its two
+    samples' mixed by ``scheme`` (:func:`~lbdu_gtsam.integration.step_psd`, linear), so
+    its columns go to both samples' blocks with those weights."""
+    M = w.shape[0]
+    white = torch.zeros(M, 81, n_blocks, 6, dtype=w.dtype)
+    one, zero = np.ones(()), np.zeros(())
+    weights = (float(step_psd(one, zero, scheme)), float(step_psd(zero, one, scheme)))
+
+    def sink(k: int, X: torch.Tensor) -> None:
+        X = X.reshape(M, 81, 1, 6)
+        for j, c in enumerate(weights):
+            if c:
+                idx = block[:, k + j].view(M, 1, 1, 1).expand(M, 81, 1, 6)
+                white.scatter_add_(2, idx, c * X)
+    return covariance_basis(w, a, dt, sink), white
+
+
 def horizon_set(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Tensor,
                 v: torch.Tensor, p: torch.Tensor, valid: torch.Tensor,
                 horizon_s: float) -> HorizonSet:
     """One horizon's windows: corrected inputs ``w``, ``a`` (M, N, 3), ``dt`` (M, N), GT
     ``R`` (M, N+1, 3, 3), ``v``, ``p`` (M, N+1, 3) from each window's start."""
     with torch.no_grad():
-        n = w.shape[1]
-        e_R, e_v, e_p, _ = window_residuals(w, a, dt, R, v, p, n)
-        e = torch.cat([e_R[:, -1], e_v[:, -1], e_p[:, -1]], -1)
-        return HorizonSet(horizon_s, e, covariance_basis(w, a, dt), valid.to(w.dtype))
+        return HorizonSet(horizon_s, end_residuals(w, a, dt, R, v, p), covariance_basis(w, a, dt),
+                          valid.to(w.dtype))
+
+
+def end_residuals(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Tensor,
+                  v: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """(M, 9) [phi, v, p] residuals at the end of each window (inputs as :func:`horizon_set`)."""
+    e_R, e_v, e_p, _ = window_residuals(w, a, dt, R, v, p, w.shape[1])
+    return torch.cat([e_R[:, -1], e_v[:, -1], e_p[:, -1]], -1)
+
+
+def gaussian_nll(C: torch.Tensor, e: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Masked mean over windows of ``1/2 (e^T C^-1 e + ln det C)``, ``C`` (M, d, d),
+    ``e`` (M, d), ``valid`` (M,)."""
+    L = torch.linalg.cholesky(C)
+    z = torch.linalg.solve_triangular(L, e[..., None], upper=False)[..., 0]
+    logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+    per = 0.5 * (z.pow(2).sum(-1) + logdet)
+    return (per * valid).sum() / valid.sum().clamp_min(1)
 
 
 def multi_horizon_nll(sets: list[HorizonSet], log_theta: torch.Tensor,
@@ -148,12 +194,56 @@ def multi_horizon_nll(sets: list[HorizonSet], log_theta: torch.Tensor,
     theta = torch.exp(log_theta)
     total = 0.0
     for s in sets:
-        C = s.covariance(theta)[:, rows, rows]
-        L = torch.linalg.cholesky(C)
-        z = torch.linalg.solve_triangular(L, s.e[:, rows, None], upper=False)[..., 0]
-        logdet = 2 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-        per = 0.5 * (z.pow(2).sum(-1) + logdet)
-        total = total + (per * s.valid).sum() / s.valid.sum().clamp_min(1)
+        total = total + gaussian_nll(s.covariance(theta)[:, rows, rows], s.e[:, rows], s.valid)
+    return total / len(sets)
+
+
+@dataclass
+class BlockHorizonSet:
+    """Windows of one horizon for the per-sample uncertainty net: end residuals ``e``
+    (M, 9), ``white`` (M, 81, n_blocks, 6) and ``basis`` (M, 9, 9, 27) of
+    :func:`block_basis`, ``valid`` (M,), and where each block's densities come from:
+    sequence ``seq`` (M,) and encoder anchor ``anchors`` (M, n_blocks)."""
+
+    horizon_s: float
+    e: torch.Tensor
+    white: torch.Tensor
+    basis: torch.Tensor
+    valid: torch.Tensor
+    seq: np.ndarray
+    anchors: torch.Tensor
+
+    def __len__(self) -> int:
+        return len(self.e)
+
+    def covariance(self, idx: torch.Tensor, psd: torch.Tensor, theta: torch.Tensor
+                   ) -> torch.Tensor:
+        """(B, 9, 9) end covariances of windows ``idx`` (B,) for their blocks' densities
+        ``psd`` (B, n_blocks, 6) and the constants ``theta`` (27,) (WHITE unused)."""
+        W = self.white[idx].to(psd.dtype)
+        return (torch.einsum("mcbj,mbj->mc", W, psd).view(len(idx), 9, 9)
+                + self.basis[idx] @ theta)
+
+
+def net_horizon_nll(sets: list[BlockHorizonSet], batches: list[torch.Tensor],
+                    log_psd: list[torch.Tensor], log_theta: torch.Tensor) -> torch.Tensor:
+    """The multi-horizon NLL of the per-sample densities: for each set its windows
+    ``batches[i]`` with their blocks' ``log_psd[i]`` (B, n_blocks, 6), constants
+    ``log_theta`` (27,) (walk, start-bias error, GT floor). Decoupled as stage 3 and
+    :func:`fit_variances` are: the rotation block moves the gyro side, the
+    velocity/position block only the accel side (the gyro side enters it detached)."""
+    gyro = torch.zeros(N_THETA, dtype=torch.bool)
+    gyro[GYRO_THETA] = True
+    theta = torch.exp(log_theta)
+    theta_vp = torch.where(gyro, theta.detach(), theta)
+    total = 0.0
+    for s, idx, lp in zip(sets, batches, log_psd):
+        psd = torch.exp(lp)
+        psd_vp = torch.cat([psd[..., :3].detach(), psd[..., 3:]], -1)
+        e, valid = s.e[idx], s.valid[idx]
+        C_R = s.covariance(idx, psd, theta)[:, :3, :3]
+        C_vp = s.covariance(idx, psd_vp, theta_vp)[:, 3:, 3:]
+        total = total + gaussian_nll(C_R, e[:, :3], valid) + gaussian_nll(C_vp, e[:, 3:], valid)
     return total / len(sets)
 
 

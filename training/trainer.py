@@ -92,6 +92,10 @@ class Preset:
     # so what it takes as bias the fit takes as bias too; 4 of cpu-quick's 5 s gyro windows.
     linear_segment_s: float = 20.0
     noise_stride: int = 1  # ModelConfig.noise_stride: samples between uncertainty-net runs
+    # Stage 3's objective: () the paper's, the NLL along noise_window-sample windows;
+    # window lengths (s): the multi-horizon NLL (training.horizons) at those lengths,
+    # with learned walk and start-bias error, from the tuned constants (module doc).
+    noise_horizons_s: tuple[float, ...] = ()
 
 
 RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
@@ -115,13 +119,15 @@ PRESETS = {
     "cpu-quick": Preset(width=32, window=16, batch=200, lr=5e-3, epochs=8, lambda_g=1e-10,
                         lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-2,
                         noise_epochs=15, noise_hidden=16, chunk_windows=10, dtype="float64",
-                        gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE, noise_stride=8),
+                        gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE, noise_stride=8,
+                        noise_horizons_s=horizons.HORIZONS_S),
     # Ten times cpu-quick's optimizer steps in every stage (10x the epochs on the same
     # windows and batches), nets twice as wide: what 2 cores train in well under 45 min.
     "cpu-full": Preset(width=64, window=16, batch=200, lr=5e-3, epochs=80, lambda_g=1e-10,
                        lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-2,
                        noise_epochs=150, noise_hidden=32, chunk_windows=10, dtype="float64",
-                       gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE, noise_stride=8),
+                       gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE, noise_stride=8,
+                       noise_horizons_s=horizons.HORIZONS_S),
 }
 
 
@@ -257,7 +263,9 @@ def new_model(seqs: list[TrainSeq], preset: Preset, noise: ImuNoise, dataset: st
                       rate_scale=preset.rate_scale, noise_window=16, noise_hidden=preset.noise_hidden,
                       noise_stride=preset.noise_stride,
                       noise_log_psd0=lp.tolist(), dtype=preset.dtype, ode_input=ode_input,
-                      integration=integration)
+                      integration=integration,
+                      walk_log_psd0=(np.log(noise.walk_psd()).tolist() if preset.noise_horizons_s
+                                     else None))
     return ImuModel(cfg)
 
 
@@ -528,6 +536,7 @@ class _Run:
     stop_after_epochs: int | None
     state: dict
     seqs_u: list[torch.Tensor]
+    noise: ImuNoise   # the datasheet's: the tuned fit's start and the walk floor
 
 
 def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], preset: Preset,
@@ -559,7 +568,7 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     if resume and ckpt_path.is_file():
         state, opt_state = _resume(ckpt_path, model, gt_log_var)
     r = _Run(seqs, preset, model, gt_log_var, ckpt_path, seed, progress, stop_after_epochs,
-             state, [torch.as_tensor(q.u, dtype=dtype) for q in seqs])
+             state, [torch.as_tensor(q.u, dtype=dtype) for q in seqs], noise)
     meta = {"preset": asdict(preset), "seed": seed, "stages": stages,
             "sequences": [q.name for q in seqs], "b0_rule": "training.data.initial_bias",
             **({"init": str(init)} if init is not None else {}), **(meta or {})}
@@ -601,6 +610,8 @@ def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
         # Before the ODE: with ode_input 'linear' it is trained on the calibrated
         # measurements. (A resumed stage has the fit in its checkpoint.)
         fit_linear(model, stage, ch, n, segment_s=r.preset.linear_segment_s)
+    if stage == "noise" and r.preset.noise_horizons_s:
+        return _train_noise_horizons(r, si, opts)
     traj = None
     for epoch in range(state["epoch"], epochs):
         if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:
@@ -626,9 +637,7 @@ def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
            b_frozen: torch.Tensor, maps: NoiseMaps | None = None) -> None:
     """One pass over the stage's chunks in a shuffle seeded by (seed, stage, epoch);
     records the mean losses and writes the checkpoint."""
-    from tqdm import tqdm
-
-    from lbdu_gtsam.progress import on_terminal, progress as progress_bar
+    from lbdu_gtsam.progress import progress as progress_bar
 
     _, _, per_batch, epochs = stage_shape(stage, r.preset)
     g = torch.Generator().manual_seed(r.seed * 1_000_003 + si * 10_007 + epoch)
@@ -645,7 +654,17 @@ def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
             o.step()
             sums[k] = sums.get(k, 0.0) + float(ls[k].detach()) * len(idx)
         bar.set_postfix({k: f"{float(v.detach()):.3e}" for k, v in ls.items()})
-    rec = {"stage": stage, "epoch": epoch + 1, **{k: v / len(ch.seq) for k, v in sums.items()}}
+    _end_epoch(r, stage, epoch, opts, {k: v / len(ch.seq) for k, v in sums.items()})
+
+
+def _end_epoch(r: _Run, stage: str, epoch: int, opts: dict[str, torch.optim.Optimizer],
+               losses_mean: dict[str, float]) -> None:
+    """Record an epoch's mean losses, say them on a terminal, write the checkpoint."""
+    from tqdm import tqdm
+
+    from lbdu_gtsam.progress import on_terminal
+
+    rec = {"stage": stage, "epoch": epoch + 1, **losses_mean}
     state = r.state
     state["history"].append(rec)
     if r.progress and on_terminal():  # the losses are in the model's meta.history too
@@ -679,29 +698,131 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
     The walk densities are held at or above the datasheet's: on EuRoC's train split
     (raw b0) the fit without that bound took most walks to zero, the start-bias error
     (``T^2``) explaining what the walk (``T^3``) would within 5 s, and an estimator
-    given no walk cannot follow its bias."""
-    dtype = model.cfg.torch_dtype
-    dt_s = float(np.median(np.concatenate([q.dt for q in seqs])))
+    given no walk cannot follow its bias. The white densities too: without the bound
+    the GT velocity floor took the accel y density to 2e-4 of the datasheet's
+    (:mod:`lbdu_gtsam.models`)."""
     traj = rolled_bias(model, seqs)
     sets = []
     for h in horizons_s:
-        n = max(int(round(h / dt_s)), 1)
-        ch = make_chunks(seqs, n, n, dtype)
-        b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
-                                  dtype=dtype)
-        with torch.no_grad():
-            c = (model.ode_measurements(ch.u) - frozen_bias(model, "noise", ch.s, ch.dt, b_start))
+        if (win := horizon_windows(model, seqs, traj, h)) is None:
+            continue
+        ch, w, a = win
         d = torch.float64
-        w, a = step_inputs(c.to(d), ch.dt.to(d), model.cfg.integration)
         sets.append(horizons.horizon_set(w, a, ch.dt.to(d), ch.R.to(d), ch.v.to(d), ch.p.to(d),
                                          ch.valid, h))
     theta0 = np.r_[noise.white_psd(), noise.walk_psd(), B0_SIGMA0 ** 2, np.exp(GT_LOG_VAR0)]
     floor = np.full(horizons.N_THETA, np.nan)
     floor[horizons.WALK] = noise.walk_psd()
+    floor[horizons.WHITE] = noise.white_psd()
     fit = horizons.fit_variances(sets, theta0, floor=floor)
     return {"white_psd": fit.white.tolist(), "walk_psd": fit.walk.tolist(),
             "b0_var": fit.b0.tolist(), "gt_var": fit.gt.tolist(), "nll": fit.nll,
             "horizons_s": list(horizons_s), "windows": [int(s.valid.sum()) for s in sets]}
+
+
+def horizon_windows(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndarray],
+                    horizon_s: float) -> tuple[Chunks, torch.Tensor, torch.Tensor] | None:
+    """Windows of ``horizon_s`` tiled over ``seqs`` (one per chunk) and their float64
+    step inputs ``w``, ``a``, corrected with the bias rollout ``traj``
+    (:func:`rolled_bias`) as stage 3 sees it; None when no window fits."""
+    dtype = model.cfg.torch_dtype
+    dt_s = float(np.median(np.concatenate([q.dt for q in seqs])))
+    n = max(int(round(horizon_s / dt_s)), 1)
+    ch = make_chunks(seqs, n, n, dtype)
+    if not len(ch.seq):
+        return None
+    b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]), dtype=dtype)
+    with torch.no_grad():
+        c = model.ode_measurements(ch.u) - frozen_bias(model, "noise", ch.s, ch.dt, b_start)
+    w, a = step_inputs(c.double(), ch.dt.double(), model.cfg.integration)
+    return ch, w, a
+
+
+def block_horizon_sets(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndarray],
+                       horizons_s: tuple[float, ...]) -> list[horizons.BlockHorizonSet]:
+    """The multi-horizon stage 3's windows (:class:`~training.horizons.BlockHorizonSet`),
+    one set per horizon that fits in the data, their white columns per block of the
+    uncertainty net (float32: the densities' gradients need no more)."""
+    sets = []
+    for h in horizons_s:
+        if (win := horizon_windows(model, seqs, traj, h)) is None:
+            continue
+        ch, w, a = win
+        d = torch.float64
+        dt, R, v, p = ch.dt.to(d), ch.R.to(d), ch.v.to(d), ch.p.to(d)
+        anchors, block = noise_maps.block_anchors(model.noise, ch.k0, ch.n_steps + 1)
+        with torch.no_grad():
+            basis, white = horizons.block_basis(w, a, dt, block, anchors.shape[1],
+                                                model.cfg.integration)
+            e = horizons.end_residuals(w, a, dt, R, v, p)
+        sets.append(horizons.BlockHorizonSet(h, e, white.float(), basis, ch.valid.to(d), ch.seq,
+                                             anchors))
+    return sets
+
+
+def init_from_tuned(model: ImuModel, gt_log_var: torch.Tensor, tuned: dict) -> None:
+    """Start the multi-horizon stage 3 at the tuned constants (:func:`fit_tuned`): the
+    net's decoders output the tuned white densities at every sample, the walk, start-bias
+    error and GT floor are the tuned ones; the net then learns what varies."""
+    net = model.noise
+    with torch.no_grad():
+        off = torch.log(torch.as_tensor(tuned["white_psd"], dtype=net.log_psd0.dtype)) - net.log_psd0
+        for dec, half in ((net.d_g, slice(0, 3)), (net.d_a, slice(3, 6))):
+            dec[2].weight.zero_()
+            dec[2].bias.copy_(off[half])
+        net.log_walk.copy_(torch.log(torch.as_tensor(tuned["walk_psd"])))
+        net.log_b0_var.copy_(torch.log(torch.as_tensor(tuned["b0_var"])))
+        gt_log_var.copy_(torch.log(torch.as_tensor(tuned["gt_var"])))
+
+
+def horizon_loss(model: ImuModel, sets: list[horizons.BlockHorizonSet],
+                 batches: list[torch.Tensor], seqs_u: list[torch.Tensor],
+                 gt_log_var: torch.Tensor, net_dtype: torch.dtype | None = None) -> torch.Tensor:
+    """:func:`~training.horizons.net_horizon_nll` of windows ``batches`` (one index
+    tensor per set): every block's densities from one encoder call."""
+    seq = np.concatenate([np.repeat(s.seq[b.numpy()], s.anchors.shape[1])
+                          for s, b in zip(sets, batches)])
+    k = torch.cat([s.anchors[b].reshape(-1) for s, b in zip(sets, batches)])[:, None]
+    lp = noise_log_psd(model, seqs_u, seq, k, net_dtype)[:, 0]
+    sizes = [len(b) * s.anchors.shape[1] for s, b in zip(sets, batches)]
+    lps = [x.view(len(b), -1, 6) for x, b in zip(lp.split(sizes), batches)]
+    net = model.noise
+    log_theta = torch.cat([torch.zeros(6, dtype=lp.dtype), torch.log(net.walk_psd()),
+                           net.log_b0_var, gt_log_var])
+    return horizons.net_horizon_nll(sets, batches, lps, log_theta)
+
+
+def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimizer]) -> bool:
+    """Stage 3 by the multi-horizon NLL (``Preset.noise_horizons_s``): from the tuned
+    constants (fitted here, kept as ``meta.tuned_noise``), epochs of one pass over the
+    shortest horizon's windows, each step a share of every horizon's."""
+    from lbdu_gtsam.progress import progress as progress_bar
+
+    model, state, preset = r.model, r.state, r.preset
+    if state["epoch"] == 0:
+        state[TUNED] = fit_tuned(model, r.seqs, r.noise, preset.noise_horizons_s)
+        init_from_tuned(model, r.gt_log_var, state[TUNED])
+    sets = block_horizon_sets(model, r.seqs, rolled_bias(model, r.seqs), preset.noise_horizons_s)
+    n_steps = max(-(-len(sets[0]) // preset.noise_batch), 1)
+    for epoch in range(state["epoch"], preset.noise_epochs):
+        if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:
+            return False
+        g = torch.Generator().manual_seed(r.seed * 1_000_003 + si * 10_007 + epoch)
+        perms = [torch.randperm(len(s), generator=g).tensor_split(n_steps) for s in sets]
+        total = 0.0
+        bar = progress_bar(range(n_steps), f"train noise epoch {epoch + 1}/{preset.noise_epochs}",
+                           unit="batch", disable=not r.progress)
+        for step in bar:
+            keep = [i for i, p in enumerate(perms) if len(p[step])]
+            loss = horizon_loss(model, [sets[i] for i in keep], [perms[i][step] for i in keep],
+                                r.seqs_u, r.gt_log_var, TrainKernels().torch_net_dtype)
+            opts["noise"].zero_grad()
+            loss.backward()
+            opts["noise"].step()
+            total += float(loss.detach())
+            bar.set_postfix({"noise": f"{float(loss.detach()):.3e}"})
+        _end_epoch(r, "noise", epoch, opts, {"noise": total / n_steps})
+    return True
 
 
 def _load_bias_stages(model: ImuModel, init: Path) -> None:

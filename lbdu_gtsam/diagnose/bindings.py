@@ -50,12 +50,17 @@ class ModelInputs:
 
     ``measure`` maps raw ``[gyro rad/s, accel m/s^2]`` (..., 6) float64 to the
     model's measurements, differentiably; ``b`` (N,6) the bias subtracted (or None),
-    ``psd`` (N,6) densities squared, (rad/s)^2/Hz and (m/s^2)^2/Hz.
+    ``psd`` (N,6) densities squared, (rad/s)^2/Hz and (m/s^2)^2/Hz; ``walk_psd`` (6,)
+    the bias-walk densities squared; ``gt_var`` (9,) the GT floor or None
+    (:class:`~.residuals.InputModel`).
     """
 
     def __init__(self, measure, b: np.ndarray | None, psd: np.ndarray,
-                 integration: Integration) -> None:
+                 integration: Integration, walk_psd: np.ndarray,
+                 gt_var: np.ndarray | None = None) -> None:
         self.integration = integration
+        self.walk_psd = np.asarray(walk_psd, dtype=float)
+        self.gt_var = gt_var
         self._measure = measure
         self._b = None if b is None else torch.as_tensor(b, dtype=torch.float64)
         self._psd = torch.as_tensor(psd, dtype=torch.float64)
@@ -66,6 +71,24 @@ class ModelInputs:
 
     def noise_psd(self, idx: np.ndarray) -> torch.Tensor:
         return self._psd[torch.as_tensor(idx)]
+
+
+def _gt_floor(model_dir: str | Path) -> np.ndarray | None:
+    """(9,) the GT floor variances [phi, v, p] stage 3 fitted (``meta.gt_noise_sigma``),
+    or None for a directory without them: the learned claims are tested as trained."""
+    from lbdu_gtsam.model_dir import read_meta
+
+    sigma = read_meta(model_dir).get("gt_noise_sigma")
+    if sigma is None:
+        return None
+    try:
+        var = np.square(np.concatenate([np.asarray(sigma[k], float) for k in ("phi", "v", "p")]))
+    except (KeyError, TypeError, ValueError):
+        var = None
+    if var is None or var.shape != (9,) or not np.all(np.isfinite(var)):
+        raise DataError(model_dir, "expected 3 finite sigmas each for phi, v, p",
+                        field="meta.gt_noise_sigma")
+    return var
 
 
 def _in_dtype(module, dtype: torch.dtype):
@@ -101,11 +124,13 @@ class ModelBinding:
             # the fixed calibration goes on the sequence first (:meth:`calibrate`), and
             # the binding is the model's stages alone.
             self.calibration, self.model.calibration = self.model.calibration, FixedCalibration()
+            self.gt_var = _gt_floor(model_dir) if mode == "learned" else None
         self._full = {s.name: self.calibrate(s) for s in sequences}
         self._cache: dict[int, tuple[object, InputModel]] = {}
         self._full_bias: dict[str, np.ndarray] = {}
 
     calibration: FixedCalibration = FixedCalibration()
+    gt_var: np.ndarray | None = None
 
     @property
     def gravity_mps2(self) -> float:
@@ -138,11 +163,12 @@ class ModelBinding:
         dtype = self.model.cfg.torch_dtype
         if self.mode == "linear":
             return ModelInputs(_in_dtype(self.model.linear, dtype), None,
-                               fixed_noise_psd(seq.noise, len(seq.imu)), self.integration)
+                               fixed_noise_psd(seq.noise, len(seq.imu)), self.integration,
+                               seq.noise.walk_psd())
         bound = self._bound(seq)
         b = bound.bias.trajectory(self._b0(seq, bound))
         return ModelInputs(_in_dtype(self.model.ode_measurements, dtype), b, bound.noise_psd,
-                           self.integration)
+                           self.integration, bound.bias_walk_psd, self.gt_var)
 
     def _bound(self, seq: Sequence) -> BoundImuModel:
         return bind(seq.imu, self.model, bias="learned", noise="learned", noise_params=seq.noise,

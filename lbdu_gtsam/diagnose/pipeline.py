@@ -165,7 +165,7 @@ def residual_statistics(seqs: list[Sequence], window_s: float, bias: SegmentBias
         rs.append(wr.r), zs.append(_whiten(wr.r, wr.cov)), ts.append(wr.t0_s)
         ser.append(np.full(len(starts), i))
         # Adjacent segment means of a random walk differ with variance 2 T q / 3.
-        walk = np.r_[np.full(3, seq.noise.gyro_walk ** 2), np.full(3, seq.noise.accel_walk ** 2)]
+        walk = m.walk_psd   # the model's claim (a learned walk, or the datasheet's)
         if len(b_seg) > 1:
             var = 2.0 * segment_s * walk / 3.0 + se_seg[1:] ** 2 + se_seg[:-1] ** 2
             z = np.diff(b_seg, axis=0) / np.sqrt(var)

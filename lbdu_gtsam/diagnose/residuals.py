@@ -105,6 +105,12 @@ class InputModel(Protocol):
 
     def noise_psd(self, idx: np.ndarray) -> torch.Tensor: ...
 
+    walk_psd: np.ndarray   # (6,) the bias-walk densities squared the model claims
+    # (9,) [phi, v, p] variances of the ground truth's own error that training fitted
+    # (the model directory's gt_noise_sigma), or None: at a window's start (carried by
+    # the propagation) and at its end, as training's NLL has it.
+    gt_var: np.ndarray | None
+
 
 class RawInputs:
     """The classic model: inputs as measured (bias handled as a nuisance), datasheet noise."""
@@ -113,6 +119,8 @@ class RawInputs:
         self.integration = Integration.parse(integration, "integration")
         self._psd = torch.tensor([noise.gyro_noise ** 2] * 3 + [noise.accel_noise ** 2] * 3,
                                  dtype=torch.float64)
+        self.walk_psd = noise.walk_psd()
+        self.gt_var = None
 
     def corrected(self, u: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
         return u
@@ -165,13 +173,14 @@ def residual_fn(seq: Sequence, gt: GtAtImu, starts: np.ndarray, length: int,
     scheme = model.integration
     psd = interval_psd(model.noise_psd(idx), scheme)
     pts = torch.as_tensor(points)
+    gt_cov = None if model.gt_var is None else torch.diag(torch.as_tensor(model.gt_var, **f64))
 
     def f(u: torch.Tensor, bias: torch.Tensor | None = None, with_cov: bool = False):
         uc = model.corrected(u, idx)
         if bias is not None:
             uc = uc - bias
         w, a = interval_inputs(uc[..., :3], uc[..., 3:], dt_t, scheme)
-        pre = preintegrate(w, a, dt_t, psd if with_cov else None)
+        pre = preintegrate(w, a, dt_t, psd if with_cov else None, gt_cov if with_cov else None)
         R, v, p = predict(R_i, v_i, p_i, pre, gravity)
         R, v, p = R[:, pts], v[:, pts], p[:, pts]
         e_R = torch_so3.log(R_k.transpose(-1, -2) @ R)
@@ -179,7 +188,9 @@ def residual_fn(seq: Sequence, gt: GtAtImu, starts: np.ndarray, length: int,
         e_v = (Rt @ (v - v_k)[..., None])[..., 0]
         e_p = (Rt @ (p - p_k)[..., None])[..., 0]
         r = torch.cat([e_R, e_v, e_p], -1)
-        return r, (pre.cov[:, pts] if with_cov else None)
+        if not with_cov:
+            return r, None
+        return r, pre.cov[:, pts] + (0.0 if gt_cov is None else gt_cov)
 
     return torch.tensor(u0, **f64), f
 
