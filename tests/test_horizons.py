@@ -164,7 +164,7 @@ def test_block_basis_equals_per_sample_propagation(scheme):
     block = (torch.arange(n + 1) + 3).div(8, rounding_mode="floor").expand(M, n + 1).clone()
     block[1] = (torch.arange(n + 1) + 5).div(8, rounding_mode="floor")
     psd_blocks = torch.exp(torch.randn(M, nb, 6, generator=g, dtype=torch.float64) - 10)
-    basis, white = hz.block_basis(w, a, dt, block, nb, scheme)
+    basis, white, J = hz.block_basis(w, a, dt, block, nb, scheme)
     assert torch.count_nonzero(basis[..., hz.WHITE]) == 0
     cov = torch.einsum("mcbj,mbj->mc", white, psd_blocks).view(M, 9, 9)
     sample_psd = torch.take_along_dim(psd_blocks, block[..., None], 1)       # (M, n+1, 6)
@@ -184,9 +184,9 @@ def test_net_nll_with_constant_densities_is_the_constant_nll():
     e = torch.as_tensor(rng.standard_normal((M, 9)) * 1e-3)
     valid = torch.ones(M, dtype=torch.float64)
     block = torch.arange(n + 1).div(9, rounding_mode="floor").expand(M, n + 1)
-    basis, white = hz.block_basis(w, a, dt, block, nb, Integration.MIDPOINT)
-    bs = hz.BlockHorizonSet(0.2, e, white.float(), basis, valid, np.zeros(M, int),
-                            torch.zeros(M, nb, dtype=torch.long))
+    basis, white, J = hz.block_basis(w, a, dt, block, nb, Integration.MIDPOINT)
+    bs = hz.BlockHorizonSet(0.2, e, white.float(), basis, J, valid, np.zeros(M, int),
+                            torch.zeros(M, nb, dtype=torch.long), np.zeros(M))
     cs = hz.HorizonSet(0.2, e, hz.covariance_basis(w, a, dt), valid)
     log_theta = torch.log(_theta(white=torch.tensor([1e-6] * 3 + [1e-4] * 3, dtype=torch.float64),
                                  walk=1e-8, b0=1e-6, gt=1e-7))

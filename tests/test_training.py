@@ -344,3 +344,41 @@ def test_linear_input_is_what_every_learned_path_subtracts_the_bias_from(tiny, t
     model.cfg.ode_input = "raw"
     assert ode_measurements(model, imu) is imu
     assert isinstance(m, ImuSamples)
+
+
+def test_multi_horizon_stage3_starts_at_the_tuned_constants(tiny):
+    """At the start of the multi-horizon stage 3 the net is the tuned constants: its
+    densities are the tuned white ones at every sample (floored at the datasheet), and
+    its loss equals the constant NLL of those constants (training.horizons), decoupled
+    blocks summed: the per-sample path and the 12-constant path agree."""
+    from lbdu_gtsam.training import horizons as hz
+    from lbdu_gtsam.training.trainer import (block_horizon_sets, fit_tuned, horizon_loss,
+                                             init_from_tuned, new_model, rolled_bias)
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    hs = (0.2, 0.5, 1.0)
+    model = new_model(tiny, PRESETS["cpu-quick"], EUROC_NOISE, "euroc")
+    tuned = fit_tuned(model, tiny, EUROC_NOISE, hs)
+    assert np.all(np.asarray(tuned["white_psd"]) >= EUROC_NOISE.white_psd() * (1 - 1e-12))
+    assert np.all(np.asarray(tuned["walk_psd"]) >= EUROC_NOISE.walk_psd() * (1 - 1e-12))
+    gt = torch.zeros(9, dtype=torch.float64)
+    init_from_tuned(model, gt, tuned)
+    u = torch.as_tensor(tiny[0].u)
+    with torch.no_grad():
+        psd = torch.exp(model.noise(u))
+    np.testing.assert_allclose(psd.numpy(), np.tile(tuned["white_psd"], (len(u), 1)), rtol=1e-9)
+    traj = rolled_bias(model, tiny)
+    sets = block_horizon_sets(model, tiny, traj, hs)
+    with torch.no_grad():
+        net = horizon_loss(model, sets, [torch.arange(len(s)) for s in sets], [u], gt)
+    log_theta = torch.log(torch.as_tensor(np.r_[tuned["white_psd"], tuned["walk_psd"],
+                                                tuned["b0_var"], tuned["gt_var"]]))
+    from lbdu_gtsam.training.trainer import horizon_windows
+    const = []
+    for h in hs:
+        ch, w, a = horizon_windows(model, tiny, traj, h)
+        const.append(hz.horizon_set(w, a, ch.dt.double(), ch.R.double(), ch.v.double(),
+                                    ch.p.double(), ch.valid, h))
+    want = (hz.multi_horizon_nll(const, log_theta, slice(0, 3))
+            + hz.multi_horizon_nll(const, log_theta, slice(3, 9)))
+    torch.testing.assert_close(net, want, rtol=1e-6, atol=0)

@@ -53,12 +53,17 @@ GYRO_THETA = np.r_[0:3, 6:9, 12:15, 18:21]
 @dataclass
 class HorizonSet:
     """Windows of one horizon: end residuals ``e`` (M, 9) [phi, v, p], their covariance
-    ``basis`` (M, 9, 9, 27) and ``valid`` (M,) (windows fully covered by GT)."""
+    ``basis`` (M, 9, 9, 27), ``valid`` (M,) (windows fully covered by GT), and for
+    :mod:`~lbdu_gtsam.training.segment_walk` the start-bias error's columns ``J``
+    (M, 9, 6) (``e ~ J db``), each window's sequence ``seq`` and start ``t0_s`` (M,)."""
 
     horizon_s: float
     e: torch.Tensor
     basis: torch.Tensor
     valid: torch.Tensor
+    J: torch.Tensor | None = None
+    seq: np.ndarray | None = None
+    t0_s: np.ndarray | None = None
 
     def covariance(self, theta: torch.Tensor) -> torch.Tensor:
         """(M, 9, 9) end covariances for ``theta`` (27,)."""
@@ -106,13 +111,14 @@ def bias_error_transition(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor
 
 
 def covariance_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
-                     white_sink: Callable[[int, torch.Tensor], None] | None = None
+                     observe: Callable[[int, torch.Tensor, torch.Tensor], None] | None = None
                      ) -> torch.Tensor:
     """(M, 9, 9, 27) ``basis`` of the end covariances (module doc): backward over the
     samples, ``Psi = Phi(N, k)[:9] = [P, Pb]``, each noise's column through it times its
     transpose. With the block form of ``A15``, ``Psi A15 = [P A_k, P B_k + Pb]``: nothing
-    15x15 is stored. ``white_sink(k, X)``, when given, receives step k's white-noise
-    columns ``X`` (M, 9, 9, 6) instead of the WHITE columns (:func:`block_basis`)."""
+    15x15 is stored. ``observe(k, U, h)``, when given, sees step k's white-noise columns
+    ``U = P B_k`` (M, 9, 6) and its ``dt`` ``h`` (M, 1, 1, 1) (:func:`block_basis`,
+    :func:`bias_columns`)."""
     R, E, Jr = _transition_terms(w, a, dt)
     M, N = w.shape[:2]
     P = torch.eye(9, dtype=w.dtype).repeat(M, 1, 1)
@@ -125,10 +131,9 @@ def covariance_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
         A, B = _step(R[:, k], E[:, k], Jr[:, k], a[:, k], dt[:, k])
         h = dt[:, k, None, None, None]
         U = P @ B
-        if white_sink is None:
-            basis[..., WHITE] += outer(U) / h
-        else:
-            white_sink(k, outer(U) / h)
+        basis[..., WHITE] += outer(U) / h
+        if observe is not None:
+            observe(k, U, h)
         basis[..., WALK] += outer(Pb) * h
         P, Pb = P @ A, Pb + U
     basis[..., B0] = outer(Pb)
@@ -138,35 +143,45 @@ def covariance_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
 
 
 def block_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, block: torch.Tensor,
-                n_blocks: int, scheme: Integration) -> tuple[torch.Tensor, torch.Tensor]:
+                n_blocks: int, scheme: Integration
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`covariance_basis` for densities held per block of samples (the
     uncertainty net's stride): ``block`` (M, N+1) the block of each sample. Returns the
-    basis (its WHITE columns zero) and ``white`` (M, 81, n_blocks, 6), so that the end
-    covariance is ``white . psd_blocks + basis . theta``. A step's density is its two
-    samples' mixed by ``scheme`` (:func:`~lbdu_gtsam.integration.step_psd`, linear), so
-    its columns go to both samples' blocks with those weights."""
+    basis (its WHITE columns zero), ``white`` (M, 81, n_blocks, 6), so that the end
+    covariance is ``white . psd_blocks + basis . theta``, and the bias columns ``J``
+    (M, 9, 6). A step's density is its two samples' mixed by ``scheme``
+    (:func:`~lbdu_gtsam.integration.step_psd`, linear), so its columns go to both
+    samples' blocks with those weights."""
     M = w.shape[0]
     white = torch.zeros(M, 81, n_blocks, 6, dtype=w.dtype)
+    J = torch.zeros(M, 9, 6, dtype=w.dtype)
     one, zero = np.ones(()), np.zeros(())
     weights = (float(step_psd(one, zero, scheme)), float(step_psd(zero, one, scheme)))
 
-    def sink(k: int, X: torch.Tensor) -> None:
-        X = X.reshape(M, 81, 1, 6)
+    def sink(k: int, U: torch.Tensor, h: torch.Tensor) -> None:
+        J.add_(U)
+        X = (U[:, :, None, :] * U[:, None, :, :] / h).reshape(M, 81, 1, 6)
         for j, c in enumerate(weights):
             if c:
                 idx = block[:, k + j].view(M, 1, 1, 1).expand(M, 81, 1, 6)
                 white.scatter_add_(2, idx, c * X)
-    return covariance_basis(w, a, dt, sink), white
+    basis = covariance_basis(w, a, dt, sink)
+    basis[..., WHITE] = 0.0
+    return basis, white, J
 
 
 def horizon_set(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Tensor,
                 v: torch.Tensor, p: torch.Tensor, valid: torch.Tensor,
-                horizon_s: float) -> HorizonSet:
+                horizon_s: float, seq: np.ndarray | None = None,
+                t0_s: np.ndarray | None = None) -> HorizonSet:
     """One horizon's windows: corrected inputs ``w``, ``a`` (M, N, 3), ``dt`` (M, N), GT
-    ``R`` (M, N+1, 3, 3), ``v``, ``p`` (M, N+1, 3) from each window's start."""
+    ``R`` (M, N+1, 3, 3), ``v``, ``p`` (M, N+1, 3) from each window's start; ``seq``,
+    ``t0_s`` where they come from."""
+    J = torch.zeros(w.shape[0], 9, 6, dtype=w.dtype)
     with torch.no_grad():
-        return HorizonSet(horizon_s, end_residuals(w, a, dt, R, v, p), covariance_basis(w, a, dt),
-                          valid.to(w.dtype))
+        basis = covariance_basis(w, a, dt, lambda k, U, h: J.add_(U))
+        return HorizonSet(horizon_s, end_residuals(w, a, dt, R, v, p), basis, valid.to(w.dtype),
+                          J, seq, t0_s)
 
 
 def end_residuals(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Tensor,
@@ -201,17 +216,20 @@ def multi_horizon_nll(sets: list[HorizonSet], log_theta: torch.Tensor,
 @dataclass
 class BlockHorizonSet:
     """Windows of one horizon for the per-sample uncertainty net: end residuals ``e``
-    (M, 9), ``white`` (M, 81, n_blocks, 6) and ``basis`` (M, 9, 9, 27) of
-    :func:`block_basis`, ``valid`` (M,), and where each block's densities come from:
-    sequence ``seq`` (M,) and encoder anchor ``anchors`` (M, n_blocks)."""
+    (M, 9), ``white`` (M, 81, n_blocks, 6), ``basis`` (M, 9, 9, 27) and bias columns
+    ``J`` (M, 9, 6) of :func:`block_basis`, ``valid`` (M,), where each block's densities
+    come from: sequence ``seq`` (M,) and encoder anchor ``anchors`` (M, n_blocks), and
+    the windows' starts ``t0_s`` (M,)."""
 
     horizon_s: float
     e: torch.Tensor
     white: torch.Tensor
     basis: torch.Tensor
+    J: torch.Tensor
     valid: torch.Tensor
     seq: np.ndarray
     anchors: torch.Tensor
+    t0_s: np.ndarray
 
     def __len__(self) -> int:
         return len(self.e)

@@ -34,6 +34,20 @@ so are the window residuals and the linear maps from the densities to the NLL's
 variances (:mod:`~lbdu_gtsam.training.noise_maps`); each step then runs the
 uncertainty net at the anchors of ``noise_stride`` and one small product.
 
+That is the paper's stage 3 (``Preset.noise_horizons_s = ()``, the ``paper`` preset): it
+scores 0.2 s windows, where a bias error and its drift are invisible, so its densities
+were overconfident at the seconds a smoother weighs at once. The CPU presets fit the
+multi-horizon NLL instead (:mod:`~lbdu_gtsam.training.horizons`, windows of 0.2-5 s
+scored at their end under a 15-state covariance with the bias error;
+:func:`_train_noise_horizons`): the tuned constants are fitted first
+(:func:`fit_tuned`, kept as the model's ``--noise tuned``) and the net starts from
+them, its densities per block of ``noise_stride`` samples entering the covariance
+through fixed linear maps (:func:`~lbdu_gtsam.training.horizons.block_basis`), beside
+a learned start-bias error, the GT floor and the walk. The walk is not identifiable
+within 5 s windows that start from the rollout's bias, so after the epochs it is
+fitted from segment-to-segment bias steps (:mod:`~lbdu_gtsam.training.segment_walk`);
+white and walk densities are floored at the datasheet's (:mod:`lbdu_gtsam.models`).
+
 Integration (:mod:`lbdu_gtsam.integration`, the model's ``cfg.integration``): a chunk
 holds ``L + 1`` samples (both ends of its ``L`` steps) so that the midpoint rule has
 the sample after each step; the bias is rolled over all of them and the corrected
@@ -60,12 +74,13 @@ from lbdu_gtsam.choices import Integration, RolloutScheme
 from lbdu_gtsam.integration import interval_inputs, interval_psd
 from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels
 from lbdu_gtsam.types import ImuNoise, seconds
-from lbdu_gtsam.training import horizons, losses, noise_maps
+from lbdu_gtsam.training import horizons, losses, noise_maps, segment_walk
 from lbdu_gtsam.training.noise_maps import NoiseMaps
 from lbdu_gtsam.training.data import TrainSeq, initial_bias, input_stats
 
 STAGES = ("gyro", "accel", "noise")
 TUNED = "tuned"   # a closed fit after the gradient stages (:func:`fit_tuned`), no epochs
+NOISE_WALK = "noise_walk"  # the multi-horizon stage 3's segment-step walk fit (meta record)
 CHECKPOINT = "checkpoint.pt"
 
 
@@ -591,7 +606,8 @@ def _resume(ckpt_path: Path, model: ImuModel, gt_log_var: torch.Tensor) -> tuple
     if "gt_log_var" in ck:  # checkpoints before the floor start it at GT_LOG_VAR0
         with torch.no_grad():
             gt_log_var.copy_(ck["gt_log_var"])
-    return ({k: ck[k] for k in ("stage", "epoch", "done", "history", TUNED) if k in ck},
+    return ({k: ck[k] for k in ("stage", "epoch", "done", "history", TUNED, NOISE_WALK)
+             if k in ck},
             ck["optim"])
 
 
@@ -684,8 +700,9 @@ def _save_stage(model: ImuModel, run_dir: Path, meta: dict, trained: list[str], 
     tuned = {META_KEY: state[TUNED]} if TUNED in state else {}
     if tuned:
         model.tuned_noise = TunedNoise.from_json(state[TUNED], run_dir)
+    walk = {NOISE_WALK: state[NOISE_WALK]} if NOISE_WALK in state else {}
     save_model(model, run_dir, {**meta, "trained": trained, "history": state["history"],
-                                **floor, **tuned})
+                                **floor, **tuned, **walk})
 
 
 def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
@@ -709,15 +726,35 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
         ch, w, a = win
         d = torch.float64
         sets.append(horizons.horizon_set(w, a, ch.dt.to(d), ch.R.to(d), ch.v.to(d), ch.p.to(d),
-                                         ch.valid, h))
+                                         ch.valid, h, ch.seq, ch.win_t0_s))
     theta0 = np.r_[noise.white_psd(), noise.walk_psd(), B0_SIGMA0 ** 2, np.exp(GT_LOG_VAR0)]
     floor = np.full(horizons.N_THETA, np.nan)
     floor[horizons.WALK] = noise.walk_psd()
     floor[horizons.WHITE] = noise.white_psd()
     fit = horizons.fit_variances(sets, theta0, floor=floor)
-    return {"white_psd": fit.white.tolist(), "walk_psd": fit.walk.tolist(),
+    walk_set = _walk_set(sets)
+    theta = torch.as_tensor(np.r_[fit.white, np.zeros(12), fit.gt])
+    q, steps = _segment_walk(walk_set, walk_set.covariance(theta))
+    return {"white_psd": fit.white.tolist(), "walk_psd": np.maximum(q, noise.walk_psd()).tolist(),
             "b0_var": fit.b0.tolist(), "gt_var": fit.gt.tolist(), "nll": fit.nll,
-            "horizons_s": list(horizons_s), "windows": [int(s.valid.sum()) for s in sets]}
+            "horizons_s": list(horizons_s), "windows": [int(s.valid.sum()) for s in sets],
+            "walk_fit": {"nll_walk_psd": fit.walk.tolist(), "segment_steps": steps,
+                         "horizon_s": walk_set.horizon_s, "segment_s": segment_walk.SEGMENT_S}}
+
+
+WALK_HORIZON_S = 1.0  # the windows the segment biases are fitted on (segment_walk)
+
+
+def _walk_set(sets: list):
+    """The horizon set the segment-step walk is fitted on: the one nearest 1 s."""
+    return min(sets, key=lambda st: abs(st.horizon_s - WALK_HORIZON_S))
+
+
+def _segment_walk(st, C: torch.Tensor) -> tuple[np.ndarray, int]:
+    """:func:`~training.segment_walk.walk_from_steps` of set ``st`` under the white and
+    GT covariance ``C`` (M, 9, 9) of its windows."""
+    sb = segment_walk.segment_biases(st.e, st.J, C, st.valid, st.seq, st.t0_s)
+    return segment_walk.walk_from_steps(sb)
 
 
 def horizon_windows(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndarray],
@@ -752,11 +789,11 @@ def block_horizon_sets(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndar
         dt, R, v, p = ch.dt.to(d), ch.R.to(d), ch.v.to(d), ch.p.to(d)
         anchors, block = noise_maps.block_anchors(model.noise, ch.k0, ch.n_steps + 1)
         with torch.no_grad():
-            basis, white = horizons.block_basis(w, a, dt, block, anchors.shape[1],
-                                                model.cfg.integration)
+            basis, white, J = horizons.block_basis(w, a, dt, block, anchors.shape[1],
+                                                   model.cfg.integration)
             e = horizons.end_residuals(w, a, dt, R, v, p)
-        sets.append(horizons.BlockHorizonSet(h, e, white.float(), basis, ch.valid.to(d), ch.seq,
-                                             anchors))
+        sets.append(horizons.BlockHorizonSet(h, e, white.float(), basis, J, ch.valid.to(d),
+                                             ch.seq, anchors, ch.win_t0_s))
     return sets
 
 
@@ -822,7 +859,25 @@ def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimize
             total += float(loss.detach())
             bar.set_postfix({"noise": f"{float(loss.detach()):.3e}"})
         _end_epoch(r, "noise", epoch, opts, {"noise": total / n_steps})
+    state[NOISE_WALK] = _fit_net_walk(model, sets, r.seqs_u, r.gt_log_var)
     return True
+
+
+def _fit_net_walk(model: ImuModel, sets: list, seqs_u: list[torch.Tensor],
+                  gt_log_var: torch.Tensor) -> dict:
+    """The net's walk from segment steps (:mod:`~training.segment_walk`) under its own
+    densities and the GT floor; floored at the datasheet by ``walk_psd``. Returns what
+    the model's ``meta.noise_walk`` records of the fit."""
+    st = _walk_set(sets)
+    idx = torch.arange(len(st))
+    with torch.no_grad():
+        lp = noise_log_psd(model, seqs_u, np.repeat(st.seq, st.anchors.shape[1]),
+                           st.anchors.reshape(-1, 1))[:, 0].view(len(st), -1, 6)
+        theta = torch.cat([torch.zeros(18, dtype=lp.dtype), torch.exp(gt_log_var)])
+        q, steps = _segment_walk(st, st.covariance(idx, torch.exp(lp), theta))
+        model.noise.log_walk.copy_(torch.log(torch.as_tensor(q).clamp_min(1e-300)))
+    return {"walk_psd_unfloored": q.tolist(), "segment_steps": steps, "horizon_s": st.horizon_s,
+            "segment_s": segment_walk.SEGMENT_S}
 
 
 def _load_bias_stages(model: ImuModel, init: Path) -> None:
