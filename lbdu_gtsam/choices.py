@@ -146,3 +146,13 @@ class Integration(Choice):
     the default) or the paper's zero-order hold (eq. 11)."""
     MIDPOINT = "midpoint"
     ZOH = "zoh"
+
+
+class WalkFit(Choice):
+    """How the multi-horizon stage 3 sets the bias-walk densities the estimators get
+    (``Preset.walk_fit``): 'nll' the multi-horizon NLL's own (it barely sees the walk
+    within 5 s, so they stay near the datasheet floor), 'segments' fitted to the
+    segment-to-segment bias steps (:mod:`lbdu_gtsam.training.segment_walk`)."""
+
+    NLL = "nll"
+    SEGMENTS = "segments"

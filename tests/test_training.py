@@ -1,6 +1,7 @@
 """Training: window residual bookkeeping, stage losses, exact resume on a slice of real data."""
 
-from dataclasses import replace
+import json
+from dataclasses import asdict, replace
 
 import numpy as np
 import pytest
@@ -382,3 +383,17 @@ def test_multi_horizon_stage3_starts_at_the_tuned_constants(tiny):
     want = (hz.multi_horizon_nll(const, log_theta, slice(0, 3))
             + hz.multi_horizon_nll(const, log_theta, slice(3, 9)))
     torch.testing.assert_close(net, want, rtol=1e-6, atol=0)
+
+
+def test_every_preset_is_found_from_its_saved_record(tiny, tmp_path):
+    """``meta.preset`` is the preset's JSON (tuples read back as lists, Enums as words):
+    ``preset_named_by`` finds it again (what ``lbdu diagnose --retrain`` reads)."""
+    from lbdu_gtsam.training.trainer import preset_named_by
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    for p in PRESETS.values():
+        assert preset_named_by(json.loads(json.dumps(asdict(p)))) == p
+    train(tiny, tmp_path / "m", stages=["tuned"], preset=PRESETS["cpu-quick"], noise=EUROC_NOISE,
+          dataset="euroc", progress=False)
+    assert preset_named_by(read_meta(tmp_path / "m")["preset"]) == PRESETS["cpu-quick"]
+    assert preset_named_by({"width": 1}) is None

@@ -70,7 +70,7 @@ import torch
 
 from lbdu_gtsam.imu_model import ode_measurements
 from lbdu_gtsam.model_dir import save_model
-from lbdu_gtsam.choices import Integration, RolloutScheme
+from lbdu_gtsam.choices import Integration, RolloutScheme, WalkFit
 from lbdu_gtsam.integration import interval_inputs, interval_psd
 from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels
 from lbdu_gtsam.types import ImuNoise, seconds
@@ -111,6 +111,7 @@ class Preset:
     # window lengths (s): the multi-horizon NLL (training.horizons) at those lengths,
     # with learned walk and start-bias error, from the tuned constants (module doc).
     noise_horizons_s: tuple[float, ...] = ()
+    walk_fit: WalkFit = WalkFit.SEGMENTS  # the walk densities of those two fits
 
 
 RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
@@ -144,6 +145,13 @@ PRESETS = {
                        gyro_window=1000, gyro_batch=8, rate_scale=RATE_SCALE, noise_stride=8,
                        noise_horizons_s=horizons.HORIZONS_S),
 }
+
+
+def preset_named_by(doc: object) -> Preset | None:
+    """The preset a model directory's ``meta.preset`` (its JSON) records, or None."""
+    import json
+
+    return next((p for p in PRESETS.values() if json.loads(json.dumps(asdict(p))) == doc), None)
 
 
 @dataclass(frozen=True)
@@ -706,7 +714,8 @@ def _save_stage(model: ImuModel, run_dir: Path, meta: dict, trained: list[str], 
 
 
 def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
-              horizons_s: tuple[float, ...] = horizons.HORIZONS_S) -> dict:
+              horizons_s: tuple[float, ...] = horizons.HORIZONS_S,
+              walk_fit: WalkFit = WalkFit.SEGMENTS) -> dict:
     """The tuned constants (``meta.tuned_noise``) by the multi-horizon NLL
     (:mod:`lbdu_gtsam.training.horizons`) on windows of each horizon tiled over ``seqs``,
     corrected with the model's bias rollout as stage 3 sees it (with untrained bias
@@ -715,7 +724,8 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
     The walk densities are held at or above the datasheet's: on EuRoC's train split
     (raw b0) the fit without that bound took most walks to zero, the start-bias error
     (``T^2``) explaining what the walk (``T^3``) would within 5 s, and an estimator
-    given no walk cannot follow its bias. The white densities too: without the bound
+    given no walk cannot follow its bias; ``walk_fit`` 'segments' (default) replaces
+    them by the segment-step fit, floored the same. The white densities too: without the bound
     the GT velocity floor took the accel y density to 2e-4 of the datasheet's
     (:mod:`lbdu_gtsam.models`)."""
     traj = rolled_bias(model, seqs)
@@ -735,7 +745,8 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
     walk_set = _walk_set(sets)
     theta = torch.as_tensor(np.r_[fit.white, np.zeros(12), fit.gt])
     q, steps = _segment_walk(walk_set, walk_set.covariance(theta))
-    return {"white_psd": fit.white.tolist(), "walk_psd": np.maximum(q, noise.walk_psd()).tolist(),
+    walk = np.maximum(q, noise.walk_psd()) if walk_fit == WalkFit.SEGMENTS else fit.walk
+    return {"white_psd": fit.white.tolist(), "walk_psd": walk.tolist(),
             "b0_var": fit.b0.tolist(), "gt_var": fit.gt.tolist(), "nll": fit.nll,
             "horizons_s": list(horizons_s), "windows": [int(s.valid.sum()) for s in sets],
             "walk_fit": {"nll_walk_psd": fit.walk.tolist(), "segment_steps": steps,
@@ -837,7 +848,7 @@ def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimize
 
     model, state, preset = r.model, r.state, r.preset
     if state["epoch"] == 0:
-        state[TUNED] = fit_tuned(model, r.seqs, r.noise, preset.noise_horizons_s)
+        state[TUNED] = fit_tuned(model, r.seqs, r.noise, preset.noise_horizons_s, preset.walk_fit)
         init_from_tuned(model, r.gt_log_var, state[TUNED])
     sets = block_horizon_sets(model, r.seqs, rolled_bias(model, r.seqs), preset.noise_horizons_s)
     n_steps = max(-(-len(sets[0]) // preset.noise_batch), 1)
@@ -859,7 +870,8 @@ def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimize
             total += float(loss.detach())
             bar.set_postfix({"noise": f"{float(loss.detach()):.3e}"})
         _end_epoch(r, "noise", epoch, opts, {"noise": total / n_steps})
-    state[NOISE_WALK] = _fit_net_walk(model, sets, r.seqs_u, r.gt_log_var)
+    if preset.walk_fit == WalkFit.SEGMENTS:
+        state[NOISE_WALK] = _fit_net_walk(model, sets, r.seqs_u, r.gt_log_var)
     return True
 
 

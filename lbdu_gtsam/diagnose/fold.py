@@ -12,7 +12,6 @@ over an existing non-empty folder unless ``--overwrite``.
 
 from __future__ import annotations
 
-import dataclasses
 import tempfile
 from pathlib import Path
 
@@ -65,13 +64,15 @@ def _retrain(folded: str | Path, out: Path, meta: dict, model_dir: str | Path) -
     from lbdu_gtsam.io.asl import load_sequence
     from lbdu_gtsam.model_dir import domain_meta, load_model
     from lbdu_gtsam.training.data import prepare
-    from lbdu_gtsam.training.trainer import PRESETS, train
+    from lbdu_gtsam.training.trainer import preset_named_by, train
 
     cfg = load_model(folded).cfg
     try:
         data, stages, seed = Path(meta["data"]), list(meta["stages"]), int(meta.get("seed", 0))
-        preset = next(p for p in PRESETS.values() if dataclasses.asdict(p) == meta["preset"])
-    except (KeyError, TypeError, StopIteration):
+        preset = preset_named_by(meta["preset"])
+        if preset is None:
+            raise KeyError("preset")
+    except (KeyError, TypeError):
         raise DataError(model_dir, "--retrain needs a model from `lbdu train` (meta.data, "
                         "meta.stages and one of its presets in config.json)",
                         field="meta") from None
