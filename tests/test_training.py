@@ -397,3 +397,21 @@ def test_every_preset_is_found_from_its_saved_record(tiny, tmp_path):
           dataset="euroc", progress=False)
     assert preset_named_by(read_meta(tmp_path / "m")["preset"]) == PRESETS["cpu-quick"]
     assert preset_named_by({"width": 1}) is None
+
+
+def test_segment_walk_option_sets_the_net_walk(tiny, tmp_path):
+    """``walk_fit='segments'``: the net's walk comes from the segment-step fit, recorded
+    in ``meta.noise_walk``; 4 s of ground truth is one 20 s segment, so no step is seen
+    and the walk stays at the datasheet floor (the default keeps the NLL's)."""
+    from lbdu_gtsam.choices import WalkFit
+    from lbdu_gtsam.imu_model import learned_walk_psd
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    pre = replace(PRESETS["cpu-quick"], noise_epochs=1, noise_batch=8, noise_hidden=4,
+                  noise_horizons_s=(0.2, 1.0), walk_fit=WalkFit.SEGMENTS)
+    model = train(tiny, tmp_path / "s", stages=["noise"], preset=pre, noise=EUROC_NOISE,
+                  dataset="euroc", progress=False)
+    rec = read_meta(tmp_path / "s")["noise_walk"]
+    assert rec["segment_steps"] == 0 and rec["horizon_s"] == 1.0
+    np.testing.assert_allclose(learned_walk_psd(model), EUROC_NOISE.walk_psd(), rtol=1e-12)
+    assert read_meta(tmp_path / "s")["tuned_noise"]["walk_fit"]["used"] == "segments"

@@ -43,10 +43,12 @@ scored at their end under a 15-state covariance with the bias error;
 (:func:`fit_tuned`, kept as the model's ``--noise tuned``) and the net starts from
 them, its densities per block of ``noise_stride`` samples entering the covariance
 through fixed linear maps (:func:`~lbdu_gtsam.training.horizons.block_basis`), beside
-a learned start-bias error, the GT floor and the walk. The walk is not identifiable
-within 5 s windows that start from the rollout's bias, so after the epochs it is
-fitted from segment-to-segment bias steps (:mod:`~lbdu_gtsam.training.segment_walk`);
-white and walk densities are floored at the datasheet's (:mod:`lbdu_gtsam.models`).
+a learned start-bias error, the GT floor and the walk. The walk is hardly
+identifiable within 5 s windows that start from the rollout's bias; with
+``Preset.walk_fit`` 'segments' it is fitted after the epochs from segment-to-segment
+bias steps instead (:mod:`~lbdu_gtsam.training.segment_walk`; not the default: it
+cost accuracy). White and walk densities are floored at the datasheet's
+(:mod:`lbdu_gtsam.models`).
 
 Integration (:mod:`lbdu_gtsam.integration`, the model's ``cfg.integration``): a chunk
 holds ``L + 1`` samples (both ends of its ``L`` steps) so that the midpoint rule has
@@ -111,7 +113,11 @@ class Preset:
     # window lengths (s): the multi-horizon NLL (training.horizons) at those lengths,
     # with learned walk and start-bias error, from the tuned constants (module doc).
     noise_horizons_s: tuple[float, ...] = ()
-    walk_fit: WalkFit = WalkFit.SEGMENTS  # the walk densities of those two fits
+    # The walk densities of the tuned constants and of the net: the NLL's (floored at the
+    # datasheet). The segment-step fit makes the held-out walk claim hold (EuRoC gyro
+    # chi2/dof 2.73 -> 1.12) but cost accuracy: over 23 paired ablation cells the
+    # learned-noise modes' APE rose by a median 17 % (README, calibrated uncertainty).
+    walk_fit: WalkFit = WalkFit.NLL
 
 
 RATE_SCALE = ModelConfig.rate_scale  # physical bias rates (see ModelConfig)
@@ -715,7 +721,7 @@ def _save_stage(model: ImuModel, run_dir: Path, meta: dict, trained: list[str], 
 
 def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
               horizons_s: tuple[float, ...] = horizons.HORIZONS_S,
-              walk_fit: WalkFit = WalkFit.SEGMENTS) -> dict:
+              walk_fit: WalkFit = WalkFit.NLL) -> dict:
     """The tuned constants (``meta.tuned_noise``) by the multi-horizon NLL
     (:mod:`lbdu_gtsam.training.horizons`) on windows of each horizon tiled over ``seqs``,
     corrected with the model's bias rollout as stage 3 sees it (with untrained bias
@@ -724,8 +730,8 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
     The walk densities are held at or above the datasheet's: on EuRoC's train split
     (raw b0) the fit without that bound took most walks to zero, the start-bias error
     (``T^2``) explaining what the walk (``T^3``) would within 5 s, and an estimator
-    given no walk cannot follow its bias; ``walk_fit`` 'segments' (default) replaces
-    them by the segment-step fit, floored the same. The white densities too: without the bound
+    given no walk cannot follow its bias; ``walk_fit`` 'segments' replaces them by the
+    segment-step fit, floored the same. The white densities too: without the bound
     the GT velocity floor took the accel y density to 2e-4 of the datasheet's
     (:mod:`lbdu_gtsam.models`)."""
     traj = rolled_bias(model, seqs)
@@ -745,11 +751,13 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
     walk_set = _walk_set(sets)
     theta = torch.as_tensor(np.r_[fit.white, np.zeros(12), fit.gt])
     q, steps = _segment_walk(walk_set, walk_set.covariance(theta))
-    walk = np.maximum(q, noise.walk_psd()) if walk_fit == WalkFit.SEGMENTS else fit.walk
+    segments = np.maximum(q, noise.walk_psd())
+    walk = segments if walk_fit == WalkFit.SEGMENTS else fit.walk
     return {"white_psd": fit.white.tolist(), "walk_psd": walk.tolist(),
             "b0_var": fit.b0.tolist(), "gt_var": fit.gt.tolist(), "nll": fit.nll,
             "horizons_s": list(horizons_s), "windows": [int(s.valid.sum()) for s in sets],
-            "walk_fit": {"nll_walk_psd": fit.walk.tolist(), "segment_steps": steps,
+            "walk_fit": {"used": str(walk_fit), "nll_walk_psd": fit.walk.tolist(),
+                         "segment_walk_psd": segments.tolist(), "segment_steps": steps,
                          "horizon_s": walk_set.horizon_s, "segment_s": segment_walk.SEGMENT_S}}
 
 
