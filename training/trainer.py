@@ -734,15 +734,9 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
     segment-step fit, floored the same. The white densities too: without the bound
     the GT velocity floor took the accel y density to 2e-4 of the datasheet's
     (:mod:`lbdu_gtsam.models`)."""
-    traj = rolled_bias(model, seqs)
-    sets = []
-    for h in horizons_s:
-        if (win := horizon_windows(model, seqs, traj, h)) is None:
-            continue
-        ch, w, a = win
-        d = torch.float64
-        sets.append(horizons.horizon_set(w, a, ch.dt.to(d), ch.R.to(d), ch.v.to(d), ch.p.to(d),
-                                         ch.valid, h, ch.seq, ch.win_t0_s))
+    sets = [horizons.horizon_set(w, a, dt, R, v, p, ch.valid, h, ch.seq, ch.win_t0_s)
+            for h, ch, w, a, dt, R, v, p in _horizons_f64(model, seqs, rolled_bias(model, seqs),
+                                                          horizons_s)]
     theta0 = np.r_[noise.white_psd(), noise.walk_psd(), B0_SIGMA0 ** 2, np.exp(GT_LOG_VAR0)]
     floor = np.full(horizons.N_THETA, np.nan)
     floor[horizons.WALK] = noise.walk_psd()
@@ -794,24 +788,31 @@ def horizon_windows(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndarray
     return ch, w, a
 
 
+def _horizons_f64(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndarray],
+                  horizons_s: tuple[float, ...]):
+    """For each horizon that fits in the data, :func:`horizon_windows` and its steps and
+    ground truth in float64: ``(h, chunks, w, a, dt, R, v, p)``."""
+    for h in horizons_s:
+        if (win := horizon_windows(model, seqs, traj, h)) is None:
+            continue
+        ch, w, a = win
+        d = torch.float64
+        yield h, ch, w, a, ch.dt.to(d), ch.R.to(d), ch.v.to(d), ch.p.to(d)
+
+
 def block_horizon_sets(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndarray],
                        horizons_s: tuple[float, ...]) -> list[horizons.BlockHorizonSet]:
     """The multi-horizon stage 3's windows (:class:`~training.horizons.BlockHorizonSet`),
     one set per horizon that fits in the data, their white columns per block of the
     uncertainty net (float32: the densities' gradients need no more)."""
     sets = []
-    for h in horizons_s:
-        if (win := horizon_windows(model, seqs, traj, h)) is None:
-            continue
-        ch, w, a = win
-        d = torch.float64
-        dt, R, v, p = ch.dt.to(d), ch.R.to(d), ch.v.to(d), ch.p.to(d)
+    for h, ch, w, a, dt, R, v, p in _horizons_f64(model, seqs, traj, horizons_s):
         anchors, block = noise_maps.block_anchors(model.noise, ch.k0, ch.n_steps + 1)
         with torch.no_grad():
             basis, white, J = horizons.block_basis(w, a, dt, block, anchors.shape[1],
                                                    model.cfg.integration)
             e = horizons.end_residuals(w, a, dt, R, v, p)
-        sets.append(horizons.BlockHorizonSet(h, e, white.float(), basis, J, ch.valid.to(d),
+        sets.append(horizons.BlockHorizonSet(h, e, white.float(), basis, J, ch.valid.double(),
                                              ch.seq, anchors, ch.win_t0_s))
     return sets
 
