@@ -44,3 +44,11 @@ def test_bench_msckf_times_lbdu_run_on_the_same_segment(sim_dir, capsys):
     assert abs(bench["span_s"] - user["span_s"]) < 1e-9 and 1.5 < user["span_s"] <= 2.0
     assert user["realtime_factor"] > 0 and user["command_wall_s"] > 0
     assert r["bench"][0]["runs"]["learned"]["span_s"] == bench["span_s"]
+    assert r["bench"][0]["runs"]["noise"]["span_s"] == bench["span_s"]   # learned noise alone
+
+
+def test_bench_msckf_table_names_the_learned_noise_row(sim_dir, capsys):
+    assert main(["bench", "msckf", "--data", str(sim_dir), "--duration", "2",
+                 "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "the learned noise adds" in out and "learned bias + noise adds" in out

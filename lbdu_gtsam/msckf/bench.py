@@ -4,9 +4,10 @@
 On one EuRoC sequence (default V1_01, or ``--data``; ``--duration S``: its first S
 s) with semi-synthetic tracks, the filter runs on the problem ``lbdu run --estimator
 msckf`` builds (:func:`lbdu_gtsam.runner.build_problem`, the same start, tracks and
-end): random-walk bias + datasheet noise, then the learned bias ODE + learned noise
-(``--model``; without one, an untrained model of the default architecture, which
-costs the same to evaluate). The measurement runs in a child process with the
+end): random-walk bias + datasheet noise, the random-walk bias + learned noise (what
+the learned noise alone costs), then the learned bias ODE + learned noise (``--model``;
+without one, an untrained model of the default architecture, which costs the same to
+evaluate). The measurement runs in a child process with the
 thread settings every ``lbdu`` command gets (:mod:`lbdu_gtsam.threads`: one
 thread unless the user set one), so the numbers are what a user gets.
 
@@ -79,15 +80,15 @@ def measure(seq_dir: Path, model_dir: Path | None, duration_s: float | None) -> 
     bind(problem.seq.imu, None, noise_params=problem.seq.noise)
     t_bind = time.perf_counter() - t0
     model, model_note = _learned_model(model_dir)
-    t0 = time.perf_counter()
-    bound = bind(problem.seq.imu, model, bias="learned", noise="learned",
-                 noise_params=problem.seq.noise)
-    learned = EstimationProblem(problem.seq, bound, problem.tracks,
-                                from_ground_truth(problem.seq, bound), problem.options,
-                                problem.end_ns, problem.imu_gaps)
-    t_bind_learned = time.perf_counter() - t0
-    rows = {name: asdict(_time_filter(run_msckf, p, t_b))
-            for name, p, t_b in (("raw", problem, t_bind), ("learned", learned, t_bind_learned))}
+    rows = {"raw": asdict(_time_filter(run_msckf, problem, t_bind))}
+    for name, bias in (("noise", "raw"), ("learned", "learned")):
+        t0 = time.perf_counter()
+        bound = bind(problem.seq.imu, model, bias=bias, noise="learned",
+                     noise_params=problem.seq.noise)
+        p = EstimationProblem(problem.seq, bound, problem.tracks,
+                              from_ground_truth(problem.seq, bound), problem.options,
+                              problem.end_ns, problem.imu_gaps)
+        rows[name] = asdict(_time_filter(run_msckf, p, time.perf_counter() - t0))
     tracks = problem.tracks
     return {"sequence": problem.seq.name, "model": model_note,
             "obs_per_frame": tracks.num_obs / max(tracks.num_frames, 1), "runs": rows}
@@ -177,25 +178,30 @@ def _median_rows(benches: list[dict], name: str) -> dict:
 
 def _print_filter_table(benches: list[dict]) -> None:
     r = benches[0]
-    raw, lrn = _median_rows(benches, "raw"), _median_rows(benches, "learned")
+    raw, noi, lrn = (_median_rows(benches, k) for k in ("raw", "noise", "learned"))
     threads = ", ".join(f"{k}={v}" for k, v in user_threads().items()) or "none set (1 thread)"
     print(f"MSCKF on {r['sequence']} ({raw['span_s']:.1f} s, {r['obs_per_frame']:.0f} obs/frame, "
           f"semi-synthetic tracks), thread variables {threads}; learned model: {r['model']}; "
           f"medians of {len(benches)} run(s)")
-    print(f"{'stage [s]':<16}{'raw':>10}{'learned':>10}{'ratio':>8}")
+    print(f"{'stage [s]':<16}{'raw':>10}{'+noise':>10}{'ratio':>8}{'learned':>10}{'ratio':>8}")
     for k in ("propagation", "bias_model", "update", "total"):
-        print(f"{k:<16}{raw[k]:>10.2f}{lrn[k]:>10.2f}{lrn[k] / raw[k]:>8.2f}")
+        print(f"{k:<16}{raw[k]:>10.2f}{noi[k]:>10.2f}{noi[k] / raw[k]:>8.2f}"
+              f"{lrn[k]:>10.2f}{lrn[k] / raw[k]:>8.2f}")
     # Binding runs the noise net over the sequence once, before the filter.
-    print(f"{'bind (once)':<16}{raw['bind_s']:>10.2f}{lrn['bind_s']:>10.2f}{'':>8}")
-    print(f"{'CPU time':<16}{raw['cpu_s']:>10.2f}{lrn['cpu_s']:>10.2f}"
+    print(f"{'bind (once)':<16}{raw['bind_s']:>10.2f}{noi['bind_s']:>10.2f}{'':>8}"
+          f"{lrn['bind_s']:>10.2f}")
+    print(f"{'CPU time':<16}{raw['cpu_s']:>10.2f}{noi['cpu_s']:>10.2f}"
+          f"{noi['cpu_s'] / raw['cpu_s']:>8.2f}{lrn['cpu_s']:>10.2f}"
           f"{lrn['cpu_s'] / raw['cpu_s']:>8.2f}")
-    r_t, l_t = FilterTiming(**raw), FilterTiming(**lrn)
-    for label, fr, fl in (("x real (wall)", r_t.realtime_factor, l_t.realtime_factor),
-                          ("x real (CPU)", r_t.realtime_factor_cpu, l_t.realtime_factor_cpu)):
-        print(f"{label:<16}{fr:>9.1f}x{fl:>9.1f}x{fl / fr:>8.2f}")
-    print(f"learned adds {100 * (lrn['total'] / raw['total'] - 1):.0f}% filter wall time, "
-          f"{100 * (lrn['cpu_s'] / raw['cpu_s'] - 1):.0f}% CPU time "
-          "(targets: raw >= 20x real time, learned <= +30%)")
+    r_t, n_t, l_t = FilterTiming(**raw), FilterTiming(**noi), FilterTiming(**lrn)
+    for label, f in (("x real (wall)", lambda t: t.realtime_factor),
+                     ("x real (CPU)", lambda t: t.realtime_factor_cpu)):
+        print(f"{label:<16}{f(r_t):>9.1f}x{f(n_t):>9.1f}x{f(n_t) / f(r_t):>8.2f}"
+              f"{f(l_t):>9.1f}x{f(l_t) / f(r_t):>8.2f}")
+    for what, row, target in (("the learned noise", noi, 15), ("learned bias + noise", lrn, 30)):
+        print(f"{what} adds {100 * (row['total'] / raw['total'] - 1):.0f}% filter wall time, "
+              f"{100 * (row['cpu_s'] / raw['cpu_s'] - 1):.0f}% CPU time (target <= +{target}%)")
+    print("target: raw >= 20x real time")
 
 
 def _print_user_run(benches: list[dict], users: list[UserRun]) -> None:

@@ -6,7 +6,8 @@ tracks, the smoother runs on the same problem and window with each IMU factor:
 ``combined`` (GTSAM's native ``CombinedImuFactor``, the reference), ``native``
 (``ImuFactor`` + ``BetweenFactorConstantBias``), ``learned`` (the project's Python
 ``LearnedImuFactor`` + ``NeuralBiasFactor`` on the random-walk model, i.e. the
-same math as ``native``) and, with ``--model``, the learned bias ODE and noise.
+same math as ``native``) and, with ``--model``, the learned noise alone and the
+learned bias ODE and noise.
 It also measures what one IMU factor costs per Levenberg-Marquardt iteration as the
 estimate grows (:func:`callback_cost`), Python against native.
 Real-time factor = sequence span / smoother time, by the wall clock and by the
@@ -59,8 +60,8 @@ def measure(seq: "Sequence", model_dir: Path | None) -> dict:
     tracks = simulate_tracks(seq, seed=0)
     variants = [("combined", "raw", "fixed"), ("native", "raw", "fixed"),
                 ("learned", "raw", "fixed")]
-    if model_dir is not None:
-        variants.append(("learned", "learned", "learned"))
+    if model_dir is not None:   # the learned noise alone, then with the learned bias
+        variants += [("learned", "raw", "learned"), ("learned", "learned", "learned")]
     rows = {}
     for imu_factor, bias, noise in variants:
         model = bind(seq.imu, model_dir, bias=bias, noise=noise, noise_params=seq.noise)
