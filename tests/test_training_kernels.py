@@ -135,7 +135,8 @@ def _train_seq(n: int = 4000) -> TrainSeq:
 @pytest.mark.parametrize("stage", trainer.STAGES)
 def test_default_kernels_give_the_reference_loss_and_gradient(stage):
     q = _train_seq()
-    pre = replace(trainer.PRESETS["cpu-quick"], gyro_window=400)
+    # the paper's stage-3 loss (the kernels under test; cpu-quick's own is multi-horizon)
+    pre = replace(trainer.PRESETS["cpu-quick"], gyro_window=400, noise_horizons_s=())
     model = trainer.new_model([q], pre, EUROC_NOISE, "sim", "raw")
     with torch.no_grad():
         for p in [*model.bias.f_g.out.parameters(), *model.bias.f_a.out.parameters(),
@@ -165,7 +166,7 @@ def test_default_kernels_give_the_reference_loss_and_gradient(stage):
 def _stage3(stride: int):
     """A stage-3 setup on the synthetic sequence with a non-trivial uncertainty net."""
     q = _train_seq(1200)
-    pre = replace(trainer.PRESETS["cpu-quick"], noise_stride=stride)
+    pre = replace(trainer.PRESETS["cpu-quick"], noise_stride=stride, noise_horizons_s=())
     model = trainer.new_model([q], pre, EUROC_NOISE, "sim", "raw")
     torch.manual_seed(2)
     with torch.no_grad():
