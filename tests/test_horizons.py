@@ -165,14 +165,12 @@ def test_block_basis_equals_per_sample_propagation(scheme):
     block[1] = (torch.arange(n + 1) + 5).div(8, rounding_mode="floor")
     psd_blocks = torch.exp(torch.randn(M, nb, 6, generator=g, dtype=torch.float64) - 10)
     basis, white, J = hz.block_basis(w, a, dt, block, nb, scheme)
-    assert torch.count_nonzero(basis[..., hz.WHITE]) == 0
     cov = torch.einsum("mcbj,mbj->mc", white, psd_blocks).view(M, 9, 9)
     sample_psd = torch.take_along_dim(psd_blocks, block[..., None], 1)       # (M, n+1, 6)
     pre = preintegrate(w, a, dt, interval_psd(sample_psd, scheme), scan=False)
     torch.testing.assert_close(cov, pre.cov[:, -1], rtol=1e-9, atol=1e-20)
-    # the rest of the basis is covariance_basis' own
-    th = _theta(walk=1e-8, b0=1e-6, gt=1e-7)
-    torch.testing.assert_close(basis @ th, hz.covariance_basis(w, a, dt) @ th, rtol=1e-12, atol=0)
+    # the basis is covariance_basis' own, from the same pass (the tuned fit reads it)
+    assert torch.equal(basis, hz.covariance_basis(w, a, dt))
 
 
 def test_net_nll_with_constant_densities_is_the_constant_nll():
@@ -188,6 +186,7 @@ def test_net_nll_with_constant_densities_is_the_constant_nll():
     bs = hz.BlockHorizonSet(0.2, e, white.float(), basis, J, valid, np.zeros(M, int),
                             torch.zeros(M, nb, dtype=torch.long), np.zeros(M))
     cs = hz.HorizonSet(0.2, e, hz.covariance_basis(w, a, dt), valid)
+    assert torch.equal(bs.constant().basis, cs.basis)
     log_theta = torch.log(_theta(white=torch.tensor([1e-6] * 3 + [1e-4] * 3, dtype=torch.float64),
                                  walk=1e-8, b0=1e-6, gt=1e-7))
     lp = log_theta[hz.WHITE].expand(M, nb, 6)

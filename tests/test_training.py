@@ -370,6 +370,8 @@ def test_multi_horizon_stage3_starts_at_the_tuned_constants(tiny):
     np.testing.assert_allclose(psd.numpy(), np.tile(tuned["white_psd"], (len(u), 1)), rtol=1e-9)
     traj = rolled_bias(model, tiny)
     sets = block_horizon_sets(model, tiny, traj, hs)
+    # the stage's own windows, read with constant densities, give the same tuned fit
+    assert fit_tuned(model, tiny, EUROC_NOISE, hs, sets=[st.constant() for st in sets]) == tuned
     with torch.no_grad():
         net = horizon_loss(model, sets, [torch.arange(len(s)) for s in sets], [u], gt)
     log_theta = torch.log(torch.as_tensor(np.r_[tuned["white_psd"], tuned["walk_psd"],

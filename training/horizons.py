@@ -118,7 +118,7 @@ def covariance_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor,
     transpose. With the block form of ``A15``, ``Psi A15 = [P A_k, P B_k + Pb]``: nothing
     15x15 is stored. ``observe(k, U, h)``, when given, sees step k's white-noise columns
     ``U = P B_k`` (M, 9, 6) and its ``dt`` ``h`` (M, 1, 1, 1) (:func:`block_basis`,
-    :func:`bias_columns`)."""
+    :func:`horizon_set`)."""
     R, E, Jr = _transition_terms(w, a, dt)
     M, N = w.shape[:2]
     P = torch.eye(9, dtype=w.dtype).repeat(M, 1, 1)
@@ -146,10 +146,11 @@ def block_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, block: torch
                 n_blocks: int, scheme: Integration
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """:func:`covariance_basis` for densities held per block of samples (the
-    uncertainty net's stride): ``block`` (M, N+1) the block of each sample. Returns the
-    basis (its WHITE columns zero), ``white`` (M, 81, n_blocks, 6), so that the end
-    covariance is ``white . psd_blocks + basis . theta``, and the bias columns ``J``
-    (M, 9, 6). A step's density is its two samples' mixed by ``scheme``
+    uncertainty net's stride): ``block`` (M, N+1) the block of each sample. Returns
+    :func:`covariance_basis`'s basis (from the same pass, so a constant-density
+    :class:`HorizonSet` needs no second one), ``white`` (M, 81, n_blocks, 6), so that
+    the end covariance is ``white . psd_blocks + basis . theta`` with theta's WHITE
+    entries zero, and the bias columns ``J`` (M, 9, 6). A step's density is its two samples' mixed by ``scheme``
     (:func:`~lbdu_gtsam.integration.step_psd`, linear), so its columns go to both
     samples' blocks with those weights."""
     M = w.shape[0]
@@ -165,9 +166,7 @@ def block_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, block: torch
             if c:
                 idx = block[:, k + j].view(M, 1, 1, 1).expand(M, 81, 1, 6)
                 white.scatter_add_(2, idx, c * X)
-    basis = covariance_basis(w, a, dt, sink)
-    basis[..., WHITE] = 0.0
-    return basis, white, J
+    return covariance_basis(w, a, dt, sink), white, J
 
 
 def horizon_set(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Tensor,
@@ -237,10 +236,17 @@ class BlockHorizonSet:
     def covariance(self, idx: torch.Tensor, psd: torch.Tensor, theta: torch.Tensor
                    ) -> torch.Tensor:
         """(B, 9, 9) end covariances of windows ``idx`` (B,) for their blocks' densities
-        ``psd`` (B, n_blocks, 6) and the constants ``theta`` (27,) (WHITE unused)."""
+        ``psd`` (B, n_blocks, 6) and the constants ``theta`` (27,) (its WHITE entries are
+        not used: the white noise is ``white``'s)."""
         W = self.white[idx].to(psd.dtype)
+        theta = torch.cat([torch.zeros_like(theta[WHITE]), theta[WHITE.stop:]])
         return (torch.einsum("mcbj,mbj->mc", W, psd).view(len(idx), 9, 9)
                 + self.basis[idx] @ theta)
+
+    def constant(self) -> HorizonSet:
+        """The same windows for constant densities (the tuned fit), sharing the basis."""
+        return HorizonSet(self.horizon_s, self.e, self.basis, self.valid, self.J, self.seq,
+                          self.t0_s)
 
 
 def net_horizon_nll(sets: list[BlockHorizonSet], batches: list[torch.Tensor],

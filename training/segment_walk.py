@@ -56,21 +56,21 @@ def segment_biases(e: torch.Tensor, J: torch.Tensor, C: torch.Tensor, valid: tor
     keys = sorted({(int(a), int(b)) for a, b in zip(seq[ok], seg[ok])})
     members = [ok & (seq == q) & (seg == s) for q, s in keys]
     keep = [i for i, m in enumerate(members) if m.sum() >= min_windows]
-    H_g, g_g = _gls(e[:, :3], J[:, :3, :3], C[:, :3, :3])
     db = np.zeros((len(keep), 6))
     cov = np.zeros((len(keep), 6, 6))
-    db_g_w = np.zeros((len(e), 3))
+
+    def solve(e_: torch.Tensor, J_: torch.Tensor, C_: torch.Tensor, half: slice) -> None:
+        H, g = _gls(e_, J_, C_)
+        for j, i in enumerate(keep):
+            m = members[i]
+            cov[j, half, half] = np.linalg.inv(H[m].sum(0))
+            db[j, half] = cov[j, half, half] @ g[m].sum(0)
+    solve(e[:, :3], J[:, :3, :3], C[:, :3, :3], slice(0, 3))
+    db_g_w = np.zeros((len(e), 3))   # each window's segment gyro bias
     for j, i in enumerate(keep):
-        m = members[i]
-        cov[j, :3, :3] = np.linalg.inv(H_g[m].sum(0))
-        db[j, :3] = cov[j, :3, :3] @ g_g[m].sum(0)
-        db_g_w[m] = db[j, :3]
+        db_g_w[members[i]] = db[j, :3]
     e_a = e[:, 3:] - (J[:, 3:, :3] @ torch.as_tensor(db_g_w)[..., None])[..., 0]
-    H_a, g_a = _gls(e_a, J[:, 3:, 3:], C[:, 3:, 3:])
-    for j, i in enumerate(keep):
-        m = members[i]
-        cov[j, 3:, 3:] = np.linalg.inv(H_a[m].sum(0))
-        db[j, 3:] = cov[j, 3:, 3:] @ g_a[m].sum(0)
+    solve(e_a, J[:, 3:, 3:], C[:, 3:, 3:], slice(3, 6))
     k = np.asarray(keys, dtype=int).reshape(-1, 2)[keep]
     return SegmentBiases(db, cov, k[:, 0], k[:, 1])
 

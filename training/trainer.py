@@ -721,11 +721,13 @@ def _save_stage(model: ImuModel, run_dir: Path, meta: dict, trained: list[str], 
 
 def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
               horizons_s: tuple[float, ...] = horizons.HORIZONS_S,
-              walk_fit: WalkFit = WalkFit.NLL) -> dict:
+              walk_fit: WalkFit = WalkFit.NLL,
+              sets: list[horizons.HorizonSet] | None = None) -> dict:
     """The tuned constants (``meta.tuned_noise``) by the multi-horizon NLL
     (:mod:`lbdu_gtsam.training.horizons`) on windows of each horizon tiled over ``seqs``,
     corrected with the model's bias rollout as stage 3 sees it (with untrained bias
-    stages: the constant b0); start values the datasheet ``noise``.
+    stages: the constant b0); start values the datasheet ``noise``. ``sets``: those
+    windows already built (the multi-horizon stage 3 has them), else built here.
 
     The walk densities are held at or above the datasheet's: on EuRoC's train split
     (raw b0) the fit without that bound took most walks to zero, the start-bias error
@@ -734,9 +736,10 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
     segment-step fit, floored the same. The white densities too: without the bound
     the GT velocity floor took the accel y density to 2e-4 of the datasheet's
     (:mod:`lbdu_gtsam.models`)."""
-    sets = [horizons.horizon_set(w, a, dt, R, v, p, ch.valid, h, ch.seq, ch.win_t0_s)
-            for h, ch, w, a, dt, R, v, p in _horizons_f64(model, seqs, rolled_bias(model, seqs),
-                                                          horizons_s)]
+    if sets is None:
+        sets = [horizons.horizon_set(w, a, dt, R, v, p, ch.valid, h, ch.seq, ch.win_t0_s)
+                for h, ch, w, a, dt, R, v, p in _horizons_f64(model, seqs,
+                                                              rolled_bias(model, seqs), horizons_s)]
     theta0 = np.r_[noise.white_psd(), noise.walk_psd(), B0_SIGMA0 ** 2, np.exp(GT_LOG_VAR0)]
     floor = np.full(horizons.N_THETA, np.nan)
     floor[horizons.WALK] = noise.walk_psd()
@@ -856,10 +859,13 @@ def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimize
     from lbdu_gtsam.progress import progress as progress_bar
 
     model, state, preset = r.model, r.state, r.preset
-    if state["epoch"] == 0:
-        state[TUNED] = fit_tuned(model, r.seqs, r.noise, preset.noise_horizons_s, preset.walk_fit)
-        init_from_tuned(model, r.gt_log_var, state[TUNED])
+    # The bias is frozen: one rollout and one pass per horizon serve the tuned fit and
+    # the net (the tuned constants' windows are the same, read with constant densities).
     sets = block_horizon_sets(model, r.seqs, rolled_bias(model, r.seqs), preset.noise_horizons_s)
+    if state["epoch"] == 0:
+        state[TUNED] = fit_tuned(model, r.seqs, r.noise, preset.noise_horizons_s, preset.walk_fit,
+                                 [st.constant() for st in sets])
+        init_from_tuned(model, r.gt_log_var, state[TUNED])
     n_steps = max(-(-len(sets[0]) // preset.noise_batch), 1)
     for epoch in range(state["epoch"], preset.noise_epochs):
         if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:
