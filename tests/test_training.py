@@ -417,3 +417,27 @@ def test_segment_walk_option_sets_the_net_walk(tiny, tmp_path):
     assert rec["segment_steps"] == 0 and rec["horizon_s"] == 1.0
     np.testing.assert_allclose(learned_walk_psd(model), EUROC_NOISE.walk_psd(), rtol=1e-12)
     assert read_meta(tmp_path / "s")["tuned_noise"]["walk_fit"]["used"] == "segments"
+
+
+def test_bench_times_the_multi_horizon_stage3_training_runs(tiny, tmp_path):
+    """``lbdu bench train``'s ``horizons`` row: training's steps of the multi-horizon
+    stage 3 (as many per epoch), its float64 every-sample reference at the same loss to
+    1 % after the same steps, and the weighted ratios count only the stage 3 the preset
+    trains (the paper's window-loss row, here 10x faster, is left out)."""
+    from lbdu_gtsam.training import bench, trainer
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    pre = replace(PRESETS["cpu-quick"], noise_epochs=1, noise_batch=8, noise_hidden=4,
+                  noise_horizons_s=(0.2, 1.0))
+    model = trainer.new_model(tiny, pre, EUROC_NOISE, "euroc")
+    n_steps = 1 + (len(make_chunks(tiny, 40, 40, T).seq) - 1) // pre.noise_batch
+    default = bench.time_horizons(model, tiny, pre, False, 2)
+    ref = bench.time_horizons(bench.reference_form(model), tiny, pre, True, 2)
+    assert default[4] == ref[4] == n_steps * pre.noise_epochs
+    assert abs(default[3] / ref[3] - 1) < 0.01
+    rows = [bench.StageTiming(s, k, 1, False, 100, w, w, 1.0, n, 0.0)
+            for s, n in (("gyro", 1), ("accel", 1), ("noise", 100), (bench.HORIZONS, 1))
+            for k, w in (("reference", 10.0 if s == "noise" else 2.0), ("default", 1.0))]
+    ref_rows = {r.stage: r for r in rows if r.kernels == "reference"}
+    assert bench.trained_stages(rows) == {"gyro", "accel", bench.HORIZONS}
+    assert bench.weighted([r for r in rows if r.kernels == "default"], ref_rows) == (2.0, 2.0)

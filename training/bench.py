@@ -8,6 +8,10 @@ from the same weights: with :data:`~lbdu_gtsam.training.trainer.REFERENCE_KERNEL
 model form before ``noise_stride`` (the uncertainty net at every sample), so its
 loss difference is that of the model change too; stage 3 runs at least one epoch of
 steps, for the held densities to move away from the untrained (constant) net.
+The CPU presets train stage 3 by the multi-horizon NLL instead: the ``horizons`` row
+times it as training runs it (windows and tuned fit once per stage, then the net's
+steps), against the same code with the every-sample net in float64; the weighted
+ratios count the stage 3 the preset trains.
 It prints samples per second by the wall clock and per CPU-second (per core), their
 ratio, the relative difference of the loss after the last step, and the ratios
 weighted by the steps the preset takes in each stage on these windows. Then the default kernels once per
@@ -182,6 +186,44 @@ def time_stage(model, seqs: list, stage: str, preset, kernels, steps: int
     return per * L, t_wall / steps, t_cpu / steps, loss, n_batches * epochs
 
 
+HORIZONS = "horizons"  # the CPU presets' stage 3, the multi-horizon NLL (its own row)
+
+
+def time_horizons(model, seqs: list, preset, reference: bool, steps: int
+                  ) -> tuple[int, float, float, float, int]:
+    """:func:`time_stage` for the multi-horizon stage 3 as training runs it
+    (``trainer.horizon_stage_start`` once, then ``horizon_step``), its once-per-stage
+    cost spread over the stage's steps. ``reference``: the uncertainty net in float64."""
+    import torch
+
+    from lbdu_gtsam.training import trainer
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    model = copy.deepcopy(model)
+    gt_log_var = torch.nn.Parameter(torch.tensor(trainer.GT_LOG_VAR0, dtype=torch.float64))
+    w0, c0 = time.perf_counter(), time.process_time()
+    sets, _ = trainer.horizon_stage_start(model, seqs, EUROC_NOISE, preset, gt_log_var, fresh=True)
+    w_stage, c_stage = time.perf_counter() - w0, time.process_time() - c0
+    n_steps = trainer.horizon_steps(sets, preset.noise_batch)
+    train_steps = n_steps * preset.noise_epochs
+    steps = max(steps, n_steps)
+    batches = [b for e in range(steps // n_steps + 1)
+               for b in trainer.horizon_epoch(sets, n_steps, torch.Generator().manual_seed(e))]
+    seqs_u = [torch.as_tensor(q.u, dtype=model.cfg.torch_dtype) for q in seqs]
+    opt = trainer._optimizers(model, "noise", preset, gt_log_var)["noise"]
+    net_dtype = None if reference else trainer.TrainKernels().torch_net_dtype
+    t_wall, t_cpu = w_stage / train_steps * steps, c_stage / train_steps * steps
+    for i, b in enumerate(batches[:steps + 1]):
+        w0, c0 = time.perf_counter(), time.process_time()
+        loss = trainer.horizon_step(model, sets, b, seqs_u, gt_log_var, opt, net_dtype)
+        if i:  # the first step warms up
+            t_wall += time.perf_counter() - w0
+            t_cpu += time.process_time() - c0
+    dt_s = float(np.median(np.concatenate([q.dt for q in seqs])))
+    samples = sum(len(x) * round(s.horizon_s / dt_s) for s, x in zip(sets, b))
+    return samples, t_wall / steps, t_cpu / steps, loss, train_steps
+
+
 def measure(seqs: list, preset, model, steps: int, threads: list[int]) -> list[StageTiming]:
     import torch
 
@@ -192,11 +234,13 @@ def measure(seqs: list, preset, model, steps: int, threads: list[int]) -> list[S
 
     def run(stage, name, kernels, n_threads, competitor):
         torch.set_num_threads(n_threads)
-        m = reference if name == "reference" else model
-        rows.append(StageTiming(stage, name, n_threads, competitor,
-                                *time_stage(m, seqs, stage, preset, kernels, steps),
-                                os.getloadavg()[0]))
-    for stage in trainer.STAGES:
+        ref = name == "reference"
+        m = reference if ref else model
+        timing = (time_horizons(m, seqs, preset, ref, steps) if stage == HORIZONS
+                  else time_stage(m, seqs, stage, preset, kernels, steps))
+        rows.append(StageTiming(stage, name, n_threads, competitor, *timing, os.getloadavg()[0]))
+    stages = (*trainer.STAGES, *((HORIZONS,) if preset.noise_horizons_s else ()))
+    for stage in stages:
         run(stage, "reference", trainer.REFERENCE_KERNELS, 1, False)
         run(stage, "default", trainer.TrainKernels(), 1, False)
     stop = mp.Event()
@@ -209,7 +253,7 @@ def measure(seqs: list, preset, model, steps: int, threads: list[int]) -> list[S
             for n_threads in threads:
                 if n_threads == 1 and not competitor:
                     continue  # measured above
-                for stage in trainer.STAGES:
+                for stage in stages:
                     run(stage, "default", trainer.TrainKernels(), n_threads, competitor)
         finally:
             if proc is not None:
@@ -218,18 +262,27 @@ def measure(seqs: list, preset, model, steps: int, threads: list[int]) -> list[S
     return rows
 
 
+def trained_stages(rows: list[StageTiming]) -> set[str]:
+    """The stages a training of the bench's preset runs: its stage 3 is the multi-horizon
+    NLL when the rows have one, else the paper's window NLL."""
+    has_horizons = any(r.stage == HORIZONS for r in rows)
+    return {"gyro", "accel", HORIZONS if has_horizons else "noise"}
+
+
 def weighted(rows: list[StageTiming], ref: dict[str, StageTiming]) -> tuple[float, float]:
-    """Ratios (by wall, by CPU) of the reference's time for all stages' training steps
-    to that of ``rows`` (one per stage), each stage weighted by its steps."""
+    """Ratios (by wall, by CPU) of the reference's time for the training steps of the
+    stages the preset trains (:func:`trained_stages`) to that of ``rows`` (one per
+    stage), each stage weighted by its steps."""
     def total(rs, attr):
         return sum(r.train_steps * getattr(r, attr) for r in rs)
+    rows = [r for r in rows if r.stage in trained_stages(rows)]
     base = [ref[r.stage] for r in rows]
     return total(base, "wall_s") / total(rows, "wall_s"), total(base, "cpu_s") / total(rows, "cpu_s")
 
 
 def _print(rows: list[StageTiming], header: str) -> None:
     print(header)
-    print(f"{'stage':6} {'kernels':10} {'thr':>3} {'compete':>7} {'samples/s':>10} "
+    print(f"{'stage':8} {'kernels':10} {'thr':>3} {'compete':>7} {'samples/s':>10} "
           f"{'per CPU-s':>10} {'x ref wall':>10} {'x ref CPU':>9} {'loss rel diff':>13} "
           f"{'load':>5}")
     ref = {r.stage: r for r in rows if r.kernels == "reference"}
@@ -237,11 +290,13 @@ def _print(rows: list[StageTiming], header: str) -> None:
     for r in rows:
         b = ref[r.stage]
         groups.setdefault((r.kernels, r.threads, r.competitor), []).append(r)
-        print(f"{r.stage:6} {r.kernels:10} {r.threads:3d} {'yes' if r.competitor else 'no':>7} "
+        print(f"{r.stage:8} {r.kernels:10} {r.threads:3d} {'yes' if r.competitor else 'no':>7} "
               f"{r.samples_per_s:10.0f} {r.samples_per_cpu_s:10.0f} "
               f"{b.wall_s / r.wall_s:10.2f} {b.cpu_s / r.cpu_s:9.2f} "
               f"{abs(r.loss - b.loss) / abs(b.loss):13.2e} {r.load:5.1f}")
-    steps = ", ".join(f"{r.stage} {r.train_steps}" for r in rows if r.kernels == "reference")
+    trained = trained_stages(rows)
+    steps = ", ".join(f"{r.stage} {r.train_steps}" for r in rows
+                      if r.kernels == "reference" and r.stage in trained)
     print(f"weighted by the steps of training ({steps}):")
     for (kernels, threads, competitor), rs in groups.items():
         if kernels != "reference":

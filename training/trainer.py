@@ -852,6 +852,48 @@ def horizon_loss(model: ImuModel, sets: list[horizons.BlockHorizonSet],
     return horizons.net_horizon_nll(sets, batches, lps, log_theta)
 
 
+def horizon_stage_start(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise, preset: Preset,
+                        gt_log_var: torch.Tensor, fresh: bool
+                        ) -> tuple[list[horizons.BlockHorizonSet], dict | None]:
+    """What the multi-horizon stage 3 computes once: its windows, and when ``fresh`` (not
+    resumed) the tuned constants (:func:`fit_tuned`) the net and the GT floor start at."""
+    # The bias is frozen: one rollout and one pass per horizon serve the tuned fit and
+    # the net (the tuned constants' windows are the same, read with constant densities).
+    sets = block_horizon_sets(model, seqs, rolled_bias(model, seqs), preset.noise_horizons_s)
+    if not fresh:
+        return sets, None
+    tuned = fit_tuned(model, seqs, noise, preset.noise_horizons_s, preset.walk_fit,
+                      [st.constant() for st in sets])
+    init_from_tuned(model, gt_log_var, tuned)
+    return sets, tuned
+
+
+def horizon_steps(sets: list[horizons.BlockHorizonSet], batch: int) -> int:
+    """Steps per epoch of the multi-horizon stage 3: one pass over the shortest horizon."""
+    return max(-(-len(sets[0]) // batch), 1)
+
+
+def horizon_epoch(sets: list[horizons.BlockHorizonSet], n_steps: int, g: torch.Generator
+                  ) -> list[list[torch.Tensor]]:
+    """Each step's windows of every set (empty where a set has fewer windows than steps)."""
+    perms = [torch.randperm(len(s), generator=g).tensor_split(n_steps) for s in sets]
+    return [[p[step] for p in perms] for step in range(n_steps)]
+
+
+def horizon_step(model: ImuModel, sets: list[horizons.BlockHorizonSet],
+                 batches: list[torch.Tensor], seqs_u: list[torch.Tensor],
+                 gt_log_var: torch.Tensor, opt: torch.optim.Optimizer,
+                 net_dtype: torch.dtype | None) -> float:
+    """One Adam step of the multi-horizon NLL on ``batches`` (:func:`horizon_epoch`)."""
+    keep = [i for i, b in enumerate(batches) if len(b)]
+    loss = horizon_loss(model, [sets[i] for i in keep], [batches[i] for i in keep], seqs_u,
+                        gt_log_var, net_dtype)
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    return float(loss.detach())
+
+
 def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimizer]) -> bool:
     """Stage 3 by the multi-horizon NLL (``Preset.noise_horizons_s``): from the tuned
     constants (fitted here, kept as ``meta.tuned_noise``), epochs of one pass over the
@@ -859,31 +901,24 @@ def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimize
     from lbdu_gtsam.progress import progress as progress_bar
 
     model, state, preset = r.model, r.state, r.preset
-    # The bias is frozen: one rollout and one pass per horizon serve the tuned fit and
-    # the net (the tuned constants' windows are the same, read with constant densities).
-    sets = block_horizon_sets(model, r.seqs, rolled_bias(model, r.seqs), preset.noise_horizons_s)
-    if state["epoch"] == 0:
-        state[TUNED] = fit_tuned(model, r.seqs, r.noise, preset.noise_horizons_s, preset.walk_fit,
-                                 [st.constant() for st in sets])
-        init_from_tuned(model, r.gt_log_var, state[TUNED])
-    n_steps = max(-(-len(sets[0]) // preset.noise_batch), 1)
+    sets, tuned = horizon_stage_start(model, r.seqs, r.noise, preset, r.gt_log_var,
+                                      fresh=state["epoch"] == 0)
+    if tuned is not None:
+        state[TUNED] = tuned
+    n_steps = horizon_steps(sets, preset.noise_batch)
     for epoch in range(state["epoch"], preset.noise_epochs):
         if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:
             return False
         g = torch.Generator().manual_seed(r.seed * 1_000_003 + si * 10_007 + epoch)
-        perms = [torch.randperm(len(s), generator=g).tensor_split(n_steps) for s in sets]
         total = 0.0
-        bar = progress_bar(range(n_steps), f"train noise epoch {epoch + 1}/{preset.noise_epochs}",
+        bar = progress_bar(horizon_epoch(sets, n_steps, g),
+                           f"train noise epoch {epoch + 1}/{preset.noise_epochs}",
                            unit="batch", disable=not r.progress)
-        for step in bar:
-            keep = [i for i, p in enumerate(perms) if len(p[step])]
-            loss = horizon_loss(model, [sets[i] for i in keep], [perms[i][step] for i in keep],
-                                r.seqs_u, r.gt_log_var, TrainKernels().torch_net_dtype)
-            opts["noise"].zero_grad()
-            loss.backward()
-            opts["noise"].step()
-            total += float(loss.detach())
-            bar.set_postfix({"noise": f"{float(loss.detach()):.3e}"})
+        for batches in bar:
+            loss = horizon_step(model, sets, batches, r.seqs_u, r.gt_log_var, opts["noise"],
+                                TrainKernels().torch_net_dtype)
+            total += loss
+            bar.set_postfix({"noise": f"{loss:.3e}"})
         _end_epoch(r, "noise", epoch, opts, {"noise": total / n_steps})
     if preset.walk_fit == WalkFit.SEGMENTS:
         state[NOISE_WALK] = _fit_net_walk(model, sets, r.seqs_u, r.gt_log_var)
