@@ -29,8 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=positive_float, metavar="S",
                    help="msckf, loop: the sequence's first S s (as `lbdu run --duration S`; "
                    "default: whole)")
-    p.add_argument("--repeats", type=positive_int, default=3,
-                   help="msckf: bench and `lbdu run` runs, alternating (default 3)")
+    p.add_argument("--repeats", type=positive_int,
+                   help="msckf: bench and `lbdu run` runs, alternating (default 3); "
+                   "loop: vision seeds 0..N-1 (default 5)")
     p.set_defaults(func=run)
 
 

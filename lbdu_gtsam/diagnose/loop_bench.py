@@ -11,14 +11,18 @@ the negative control):
    half, as ``lbdu diagnose --model M`` without ``--train``;
 2. write M2 = M + the accepted fix (:func:`lbdu_gtsam.diagnose.fold.write_model`);
 3. run the MSCKF and the smoother on the held-out second half (started there from
-   the ground truth, simulated tracks of one seed, the same tracks for every run)
-   under M and under M2 (:func:`lbdu_gtsam.diagnose.loop.vio_before_after`).
+   the ground truth) under M and under M2
+   (:func:`lbdu_gtsam.diagnose.loop.vio_before_after`), on the simulated tracks of each
+   of ``--repeats`` seeds, each seed's tracks the same for every run.
 
 Pass criteria: the planted effect ranked first; its estimate, less the same
 estimate on the unplanted copy (the data's own effects under M), within 20 % of the
 planted size on every axis; each estimator's APE under M2 on the planted copy
 within 10 % of its APE under M on the unplanted copy. Negative control: M2 fitted on
-the unplanted copy changes each estimator's APE by less than 5 %.
+the unplanted copy changes each estimator's APE by less than 5 %. The APE criteria
+are on the median over the seeds of the paired ratio (the same seed's tracks on both
+sides): on V1_01's second half one seed's MSCKF APE under M alone ranges from 0.06 to
+0.13 m between seeds, so one seed cannot tell a 5 % change.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ PLANTS: tuple[tuple[str, float], ...] = (("gyro_scale", 0.01), ("imu_time_offset
                                          ("gyro_g_sensitivity", 1e-3))
 ESTIMATORS = ("msckf", "smoother")
 SIZE_TOL, APE_BACK_TOL, CONTROL_TOL = 0.20, 0.10, 0.05
+SEEDS = 5  # default vision seeds (module doc)
 
 
 @dataclass(frozen=True)
@@ -51,8 +56,13 @@ class CaseResult:
     planted_rank: int                  # 1-based rank of the planted effect (0: control)
     size_axes: tuple[float, ...]       # planted part of the estimate, per axis
     accepted: tuple[str, ...]
-    ape_m: dict[str, float]            # under M on this copy
-    ape_m2: dict[str, float]           # under M2 on this copy
+    ape_m: dict[str, tuple[float, ...]]   # under M on this copy, per seed
+    ape_m2: dict[str, tuple[float, ...]]  # under M2 on this copy, per seed
+
+
+def median_ratio(num: tuple[float, ...], den: tuple[float, ...]) -> float:
+    """Median over seeds of the paired ratio ``num / den``, less one."""
+    return float(np.median(np.asarray(num) / np.asarray(den))) - 1.0
 
 
 def plant(seq: Sequence, name: str | None, value: float) -> Sequence:
@@ -76,8 +86,9 @@ def _estimate(doc: dict, name: str) -> np.ndarray:
 
 
 def run_case(seq: Sequence, name: str | None, value: float, m_dir: Path, work: Path,
-             vo, control_doc: dict | None) -> tuple[CaseResult, dict]:
-    """Diagnose, fold and rerun the estimators on one planted copy of ``seq``."""
+             vos: list, control_doc: dict | None) -> tuple[CaseResult, dict]:
+    """Diagnose, fold and rerun the estimators on one planted copy of ``seq``, once per
+    vision options of ``vos`` (one per seed)."""
     from lbdu_gtsam.diagnose import fold, loop, pipeline
     from lbdu_gtsam.diagnose.bindings import ModelBinding
 
@@ -86,8 +97,10 @@ def run_case(seq: Sequence, name: str | None, value: float, m_dir: Path, work: P
     d = pipeline.diagnose([s], None, pipeline.Options(), binding, "learned")
     m2 = fold.write_model(m_dir, work / f"m2_{name or 'control'}", d.fix)
     split = pipeline._split([s], None)
-    runs = [e for q, t in split.held_out for e in loop.vio_before_after(q, vo, m_dir, m2, t)]
-    ape = {side: {e["estimator"]: e[side]["metrics"].get("ape_m", float("nan")) for e in runs}
+    runs = [e for vo in vos for q, t in split.held_out
+            for e in loop.vio_before_after(q, vo, m_dir, m2, t)]
+    ape = {side: {est: tuple(e[side]["metrics"].get("ape_m", float("nan")) for e in runs
+                             if e["estimator"] == est) for est in ESTIMATORS}
            for side in ("before", "after")}
     size: tuple[float, ...] = ()
     if name is not None and control_doc is not None:
@@ -102,18 +115,19 @@ def run_case(seq: Sequence, name: str | None, value: float, m_dir: Path, work: P
 def table(control: CaseResult, cases: list[CaseResult]) -> tuple[list[str], bool]:
     """The pass/fail table (markdown) and whether every criterion passed."""
     out = ["| case | ranked first (planted's rank) | size (planted part, per axis) | rel. error | "
-           + " | ".join(f"{e} APE m: M clean / M planted / M2 planted (vs M clean; vs M2 "
-                        "clean)" for e in ESTIMATORS)
+           + " | ".join(f"{e} APE m, median over seeds: M clean / M planted / M2 planted "
+                        "(median paired change vs M clean; vs M2 clean)" for e in ESTIMATORS)
            + " | pass |", "|---|---|---|---|" + "---|" * len(ESTIMATORS) + "---|"]
     ok_all = True
     for c in cases:
         rel = max(abs(v / c.planted - 1.0) for v in c.size_axes)
-        back = [c.ape_m2[e] / control.ape_m[e] - 1.0 for e in ESTIMATORS]
+        back = [median_ratio(c.ape_m2[e], control.ape_m[e]) for e in ESTIMATORS]
         checks = [c.ranked_first == c.effect, rel <= SIZE_TOL,
                   all(abs(b) <= APE_BACK_TOL for b in back)]
         ok_all &= all(checks)
-        vs_loop = [c.ape_m2[e] / control.ape_m2[e] - 1.0 for e in ESTIMATORS]
-        cells = [f"{control.ape_m[e]:.4f} / {c.ape_m[e]:.4f} / {c.ape_m2[e]:.4f} "
+        vs_loop = [median_ratio(c.ape_m2[e], control.ape_m2[e]) for e in ESTIMATORS]
+        cells = [f"{np.median(control.ape_m[e]):.4f} / {np.median(c.ape_m[e]):.4f} / "
+                 f"{np.median(c.ape_m2[e]):.4f} "
                  f"({100 * b:+.1f} %; {100 * x:+.1f} %)"
                  for e, b, x in zip(ESTIMATORS, back, vs_loop)]
         out.append(f"| {c.effect}={c.planted:g} | {c.ranked_first} ({c.planted_rank}) "
@@ -122,12 +136,12 @@ def table(control: CaseResult, cases: list[CaseResult]) -> tuple[list[str], bool
                    + f" | {100 * rel:.1f} % {'PASS' if checks[1] else 'FAIL'} | "
                    + " | ".join(cells) + f" {'PASS' if checks[2] else 'FAIL'} | "
                    + ("PASS" if all(checks) else "FAIL") + " |")
-    change = [control.ape_m2[e] / control.ape_m[e] - 1.0 for e in ESTIMATORS]
+    change = [median_ratio(control.ape_m2[e], control.ape_m[e]) for e in ESTIMATORS]
     ok_c = all(abs(x) < CONTROL_TOL for x in change)
     ok_all &= ok_c
     out.append(f"| control (unplanted; accepted: {', '.join(control.accepted) or 'none'}) | "
                f"{control.ranked_first} | – | – | "
-               + " | ".join(f"{control.ape_m[e]:.4f} / – / {control.ape_m2[e]:.4f} "
+               + " | ".join(f"{np.median(control.ape_m[e]):.4f} / – / {np.median(control.ape_m2[e]):.4f} "
                             f"({100 * x:+.1f} %)" for e, x in zip(ESTIMATORS, change))
                + f" | {'PASS' if ok_c else 'FAIL'} |")
     return out, ok_all
@@ -144,15 +158,16 @@ def bench_loop(args: argparse.Namespace) -> int:
         raise DataError("lbdu bench loop", "needs --data (a EuRoC test sequence folder) and "
                         "--model (a learned EuRoC model directory)")
     seq = crop(load_sequence(data), args.duration)
-    vo = VisionOptions("simulate", ESTIMATORS, seed=0)
+    seeds = args.repeats or SEEDS
+    vos = [VisionOptions("simulate", ESTIMATORS, seed=k) for k in range(seeds)]
     with tempfile.TemporaryDirectory(prefix="lbdu-loop-") as work:
-        control, control_doc = run_case(seq, None, 0.0, Path(args.model), Path(work), vo, None)
-        cases = [run_case(seq, n, v, Path(args.model), Path(work), vo, control_doc)[0]
+        control, control_doc = run_case(seq, None, 0.0, Path(args.model), Path(work), vos, None)
+        cases = [run_case(seq, n, v, Path(args.model), Path(work), vos, control_doc)[0]
                  for n, v in PLANTS]
     lines, ok = table(control, cases)
     header = [f"lbdu bench loop: {seq.name}, first {len(seq.imu) / seq.imu.rate_hz:.0f} s, "
               f"model {args.model}; fix fitted on the first half, estimators on the second "
-              f"(simulated tracks, seed 0)", ""]
+              f"(simulated tracks, seeds 0-{seeds - 1})", ""]
     if args.json:
         print(json.dumps({"control": dataclasses.asdict(control),
                           "cases": [dataclasses.asdict(c) for c in cases], "pass": ok}, indent=2))

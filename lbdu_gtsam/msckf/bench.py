@@ -160,7 +160,7 @@ def _bench_child(seq_dir: Path, args: argparse.Namespace) -> dict:
 def bench(args: argparse.Namespace) -> int:
     seq_dir = _sequence(args)
     benches, users = [], []
-    for _ in range(args.repeats):
+    for _ in range(args.repeats or 3):
         benches.append(_bench_child(seq_dir, args))
         users.append(time_user_run(seq_dir, args.duration))
     if args.json:
