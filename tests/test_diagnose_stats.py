@@ -75,3 +75,29 @@ def test_forward_select_finds_planted_column_and_no_spurious_one():
     assert np.all(np.abs(sel.accepted[0].theta - [0.2, -0.1]) < 4 * sel.accepted[0].stderr)
     fit = hac_fit(y, np.c_[nuis, cols["c2"]], group, np.zeros(G, int))
     np.testing.assert_allclose(fit.beta[1:], sel.accepted[0].theta)
+
+
+def test_held_out_gate_folds_only_values_that_carry():
+    """An effect whose fitted value predicts the held-out rows is folded; one fitted
+    to a slope the held-out data does not have (a bias ramp that stopped) is not, and
+    the RSS the gate reports is the nuisance-refitted one."""
+    from lbdu_gtsam.diagnose.regression import Design, held_out_gate, held_out_rss
+
+    rng = np.random.default_rng(0)
+    n = 400
+    t = np.linspace(0, 1, n)
+    nuisance = np.ones((n, 1))
+    scale, ramp = rng.standard_normal((n, 1)), t[:, None] - 0.5
+    y = 3.0 + 0.5 * scale[:, 0] + 0.05 * rng.standard_normal(n)   # no ramp here
+    d = Design(y, np.arange(n) // 4, np.zeros(n // 4, int), nuisance,
+               {"gyro_scale": scale, "accel_bias_drift": ramp})
+    values = {"gyro_scale": np.array([0.48]), "accel_bias_drift": np.array([0.8])}
+    rows = {r.name: r for r in held_out_gate(d, values)}
+    assert rows["gyro_scale"].folded and not rows["accel_bias_drift"].folded
+    assert rows["gyro_scale"].rss_with < rows["gyro_scale"].rss_without
+    r = y - 0.48 * scale[:, 0]
+    assert np.isclose(held_out_rss(d, {"gyro_scale": values["gyro_scale"]}),
+                      np.sum((r - r.mean()) ** 2))
+    # with the ramp continuing, both are folded
+    d2 = Design(y + 0.8 * ramp[:, 0], d.group, d.series, nuisance, d.columns)
+    assert all(r.folded for r in held_out_gate(d2, values))

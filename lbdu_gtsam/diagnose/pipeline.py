@@ -4,7 +4,10 @@
    (:func:`trace`, forward selection with Holm-corrected HAC tests).
 2. Fit the fix: the same tracing on the ``train`` sequences, or, without them,
    on the first half of each data sequence; the accepted effects' joint estimates
-   become an :class:`ImuCalibration`.
+   become an :class:`ImuCalibration`, less any whose fitted value does not lower the
+   held-out residuals (:func:`~lbdu_gtsam.diagnose.regression.held_out_gate`; on real
+   V1_01 under the shipped model an accel bias ramp fitted on the first half raised
+   the second half's RSS by 13 % and made the MSCKF's APE 50-100 % worse when folded).
 3. Evaluate on held-out data only (the data sequences when ``train`` is given,
    else the second halves): open-loop AOE/APE over fixed horizons, before and
    after the fix (its sample terms applied to the samples, a fitted
@@ -33,8 +36,8 @@ from lbdu_gtsam.diagnose import stats
 from lbdu_gtsam.diagnose.calibration import GRAVITY_TERM, ImuCalibration
 from lbdu_gtsam.diagnose.candidates import CANDIDATES
 from lbdu_gtsam.fixed_calibration import FixedCalibration, FoldedEffect
-from lbdu_gtsam.diagnose.regression import (Selection, forward_select, joint_estimates,
-                                            nested_tests)
+from lbdu_gtsam.diagnose.regression import (GateRow, Selection, forward_select,
+                                            held_out_gate, joint_estimates, nested_tests)
 from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, window_residuals,
                                            window_starts)
 from lbdu_gtsam.diagnose.trace import (TraceProblem, default_candidates, segment_biases,
@@ -255,12 +258,13 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
     # The fix is the accepted effects', their values fitted on the fitting data alone, so
     # the held-out comparison tests values it never saw.
     names = [t.name for t in sel.accepted]
-    fits = joint_estimates(fit_problem.design, names)
-    calib = ImuCalibration([(n, theta) for n, (theta, _) in zip(names, fits)])
+    fits = dict(zip(names, joint_estimates(fit_problem.design, names)))
+    gate = _gate(split.evaluate, fits, opts, model, gravity)
+    folded = [g.name for g in gate if g.folded]
+    calib = ImuCalibration([(n, fits[n][0]) for n in folded])
     fix = FixedCalibration(tuple(
-        FoldedEffect(n, tuple(map(float, th)), tuple(map(float, se)),
-                     tuple(s.name for s in split.fit), split.described)
-        for n, (th, se) in zip(names, fits)))
+        FoldedEffect(n, tuple(map(float, fits[n][0])), tuple(map(float, fits[n][1])),
+                     tuple(s.name for s in split.fit), split.described) for n in folded))
     before_after, after_tests = _evaluate_fix(split.evaluate, calib, opts, model, gravity)
     # Bias for the statistics: the nuisance only, so unexplained effects stay visible.
     bias_data = SegmentBias(problem, Selection(), opts.segment_s)
@@ -278,6 +282,8 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
         "accepted": [t.name for t in sel.accepted],
         "accepted_joint": _effect_rows(sel.accepted, accepted),
         "fix": {"fitted_on": split.described, "fit_accepted": [t.name for t in fit_sel.accepted],
+                "held_out_gate": [dataclasses.asdict(g) for g in gate],
+                "not_folded": [g.name for g in gate if not g.folded],
                 **calib.to_json(), "effects": fix.to_json()["effects"]},
         "before_after_open_loop": before_after,
         "after_fix_remaining": _effect_rows(after_tests, set()),
@@ -317,6 +323,17 @@ def _split(data: list[Sequence], train: list[Sequence] | None) -> _Split:
                   # needs the sequence's own start (EuRoC's at rest), not the middle of the motion.
                   [(s, int(s.imu.t_ns[h])) for s, h in zip(data, halves)], evaluated,
                   f"fit on the first half of each --data sequence, evaluated on {evaluated}")
+
+
+def _gate(eval_seqs: list[Sequence], fits: dict[str, tuple[np.ndarray, np.ndarray]],
+          opts: Options, model: ModelFactory, gravity: float) -> list[GateRow]:
+    """:func:`held_out_gate` of the effects fitted elsewhere (``fits``: name ->
+    (theta, stderr)) on the evaluated sequences' residuals."""
+    if not fits:
+        return []
+    only = Options(**{**dataclasses.asdict(opts), "candidates": tuple(fits)})
+    design = trace(eval_seqs, only, model, gravity)[0].design
+    return held_out_gate(design, {n: theta for n, (theta, _) in fits.items()})
 
 
 def _evaluate_fix(eval_seqs: list[Sequence], calib: ImuCalibration, opts: Options,

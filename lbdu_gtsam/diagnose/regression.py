@@ -167,3 +167,47 @@ def joint_estimates(d: Design, names: list[str]) -> list[tuple[np.ndarray, np.nd
         out.append((fit.beta[i:i + q], np.sqrt(np.maximum(np.diag(fit.cov[i:i + q, i:i + q]), 0.0))))
         i += q
     return out
+
+
+def held_out_rss(d: Design, values: dict[str, np.ndarray]) -> float:
+    """RSS of held-out ``d`` with the effects of ``values`` (name -> theta, fitted
+    elsewhere) removed at those values and the nuisance refitted on ``d``."""
+    r = d.y.copy()
+    for name, theta in values.items():
+        r -= d.columns[name] @ np.asarray(theta)
+    beta, *_ = np.linalg.lstsq(d.nuisance, r, rcond=None)
+    e = r - d.nuisance @ beta
+    return float(e @ e)
+
+
+@dataclass(frozen=True)
+class GateRow:
+    """One effect through :func:`held_out_gate`: the held-out RSS of the final set with
+    and without it (for a dropped one: of the set it was dropped from)."""
+
+    name: str
+    rss_with: float
+    rss_without: float
+    folded: bool
+
+
+def held_out_gate(d: Design, values: dict[str, np.ndarray]) -> list[GateRow]:
+    """Which fitted effects generalize: backward elimination on held-out ``d``, each
+    step dropping the effect whose removal lowers the RSS most, until every remaining
+    one lowers it (an effect significant where it was fitted but whose value does not
+    carry, e.g. a bias ramp that does not continue, is not folded)."""
+    keep = dict(values)
+    rows = []
+    while keep:
+        full = held_out_rss(d, keep)
+        without = {n: held_out_rss(d, {k: v for k, v in keep.items() if k != n}) for n in keep}
+        worst = min(without, key=without.get)
+        if without[worst] > full:
+            break
+        rows.append(GateRow(worst, full, without[worst], False))
+        del keep[worst]
+    if keep:
+        full = held_out_rss(d, keep)
+        rows += [GateRow(n, full, held_out_rss(d, {k: v for k, v in keep.items() if k != n}), True)
+                 for n in keep]
+    return sorted(rows, key=lambda r: list(values).index(r.name))

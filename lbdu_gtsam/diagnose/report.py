@@ -57,9 +57,14 @@ def fix_lines(j: dict) -> list[str]:
         return ["Accepted effects: none: no candidate is significant after Holm correction. "
                 "Fix: none."]
     fix = j["fix"]
+    terms = ", ".join(fmt_term(t) for t in fix["terms"]) or "none"
     out = [f"Accepted effects (selected on all the data, joint estimates): {accepted}.", "",
            f"Fix: the accepted effects, their values refitted on the fitting data alone "
-           f"({fix['fitted_on']}): " + ", ".join(fmt_term(t) for t in fix["terms"]) + "."]
+           f"({fix['fitted_on']}), that lower the evaluated data's residuals: {terms}."]
+    for g in fix.get("held_out_gate", []):
+        if not g["folded"]:
+            out.append(f"(Not folded: {g['name']}; at its fitted value the evaluated data's "
+                       f"RSS is {g['rss_with']:.4g} with it, {g['rss_without']:.4g} without.)")
     alone = fix.get("fit_accepted")
     if alone is not None and sorted(alone) != sorted(j["accepted"]):
         out.append(f"(On the fitting data alone the selection would accept: "
