@@ -278,15 +278,21 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
         model = load_model(model)
     imu = calibrated_imu(model, imu)
     dyn = LearnedBiasDynamics(model, imu) if bias == "learned" else RandomWalkBias()
-    if tuned is not None:
-        psd, walk = np.tile(tuned.white_psd, (len(imu), 1)), tuned.walk_psd
-    else:
-        psd = (learned_noise_psd(model, imu) if noise == "learned"
-               else fixed_noise_psd(noise_params, len(imu)))
-        walk = learned_walk_psd(model) if noise == "learned" else None
-        walk = bias_walk_psd(noise_params) if walk is None else walk
+    psd, walk = _densities(model, imu, noise, noise_params, tuned)
     meas = ode_measurements(model, imu) if bias == "learned" else imu
     return BoundImuModel(meas, dyn, psd, walk, integration, model.calibration.gravity_mps2)
+
+
+def _densities(model: ImuModel, imu: ImuSamples, noise: str, noise_params: ImuNoise,
+               tuned) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 6) white densities and (6,) walk densities of ``noise`` (:func:`bind`):
+    the tuned constants, the net's (with its walk when it learned one) or the datasheet's."""
+    if tuned is not None:
+        return np.tile(tuned.white_psd, (len(imu), 1)), tuned.walk_psd
+    if noise == "learned":
+        walk = learned_walk_psd(model)
+        return learned_noise_psd(model, imu), bias_walk_psd(noise_params) if walk is None else walk
+    return fixed_noise_psd(noise_params, len(imu)), bias_walk_psd(noise_params)
 
 
 def _tuned_noise(model: "str | Path | ImuModel"):
