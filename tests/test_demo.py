@@ -53,8 +53,13 @@ def test_quick_demo_runs_every_step_and_finds_the_undeclared_effect(tmp_path, mo
     # The planted gyro scale (applied in memory, declared nowhere) is found and sized.
     accepted = s["diagnosis"]["accepted"]
     assert PLANTED_EFFECT[0] in accepted
-    # The fix is made of the accepted effects (not of a re-selection on the fitting half).
-    assert [t["name"] for t in s["diagnosis"]["fix"]["terms"]] == accepted
+    # The fix is made of the accepted effects (not of a re-selection on the fitting half)
+    # whose fitted values lower the held-out residuals: the planted scale among them.
+    fix = s["diagnosis"]["fix"]
+    folded = [t["name"] for t in fix["terms"]]
+    assert folded == [n for n in accepted if n not in fix["not_folded"]]
+    assert PLANTED_EFFECT[0] in folded
+    assert {g["name"] for g in fix["held_out_gate"]} == set(accepted)
     top = s["diagnosis"]["accepted_joint"][0]
     assert top["name"] == PLANTED_EFFECT[0]
     est = np.array([a["estimate"] for a in top["axes"]])
