@@ -69,13 +69,14 @@ def test_quick_demo_runs_every_step_and_finds_the_undeclared_effect(tmp_path, mo
     for f in s["figures"]:
         assert (tmp_path / f).stat().st_size > 0
     assert json.loads((tmp_path / "diagnose" / "diagnosis.json").read_text())["accepted"]
-    _check_reports(report, (tmp_path / "diagnose" / "report.md").read_text(), accepted)
+    _check_reports(report, (tmp_path / "diagnose" / "report.md").read_text(), accepted, folded)
     _check_figures(figures, len(s["runs"]))
 
 
-def _check_reports(report: str, diag: str, accepted: list[str]) -> None:
+def _check_reports(report: str, diag: str, accepted: list[str], folded: list[str]) -> None:
     """Metrics and modes defined, one line each; the accepted effects and the fix agree
-    (the fix is made of exactly the accepted effects); units read as units."""
+    (the fix is made of exactly the ``folded`` ones, each left out said); units read as
+    units."""
     lines = report.splitlines()
     for term in ("APE / AOE:", "RPE / ROE:", "raw+fixed:", "learned+learned:"):
         assert sum(ln.startswith(f"- {term}") for ln in lines) == 1, term
@@ -83,7 +84,9 @@ def _check_reports(report: str, diag: str, accepted: list[str]) -> None:
     for text in (report, diag):
         (acc_line,) = [ln for ln in text.splitlines() if ln.startswith("Accepted effects")]
         assert set(re.findall(r"(\w+) \(", acc_line.split(":", 1)[1])) == set(accepted)
-        assert _fix_terms(text) == set(accepted)
+        assert _fix_terms(text) == set(folded)
+        for name in set(accepted) - set(folded):
+            assert f"(Not folded: {name};" in text
         assert "1 (fraction)" not in text and "scaled rows" not in text
     assert f"{PLANTED_EFFECT[0]} = [" in report and "] %" in report  # a fraction shows as %
 
