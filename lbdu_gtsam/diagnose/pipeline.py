@@ -7,7 +7,8 @@
    become an :class:`ImuCalibration`, less any whose fitted value does not lower the
    held-out residuals (:func:`~lbdu_gtsam.diagnose.regression.held_out_gate`; on real
    V1_01 under the shipped model an accel bias ramp fitted on the first half raised
-   the second half's RSS by 13 % and made the MSCKF's APE 50-100 % worse when folded).
+   the second half's RSS by 13 %, and folded with the two effects that lowered it, made
+   the MSCKF's APE there 50-100 % worse).
 3. Evaluate on held-out data only (the data sequences when ``train`` is given,
    else the second halves): open-loop AOE/APE over fixed horizons, before and
    after the fix (its sample terms applied to the samples, a fitted
