@@ -219,8 +219,9 @@ def time_horizons(model, seqs: list, preset, reference: bool, steps: int
         if i:  # the first step warms up
             t_wall += time.perf_counter() - w0
             t_cpu += time.process_time() - c0
-    dt_s = float(np.median(np.concatenate([q.dt for q in seqs])))
-    samples = sum(len(x) * round(s.horizon_s / dt_s) for s, x in zip(sets, b))
+    # samples through the loss in the last timed step
+    samples = sum(len(x) * trainer.horizon_samples(seqs, s.horizon_s)
+                  for s, x in zip(sets, batches[steps]))
     return samples, t_wall / steps, t_cpu / steps, loss, train_steps
 
 

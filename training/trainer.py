@@ -773,14 +773,19 @@ def _segment_walk(st, C: torch.Tensor) -> tuple[np.ndarray, int]:
     return segment_walk.walk_from_steps(sb)
 
 
+def horizon_samples(seqs: list[TrainSeq], horizon_s: float) -> int:
+    """Steps in a window of ``horizon_s`` at the sequences' median sample interval."""
+    dt_s = float(np.median(np.concatenate([q.dt for q in seqs])))
+    return max(int(round(horizon_s / dt_s)), 1)
+
+
 def horizon_windows(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndarray],
                     horizon_s: float) -> tuple[Chunks, torch.Tensor, torch.Tensor] | None:
     """Windows of ``horizon_s`` tiled over ``seqs`` (one per chunk) and their float64
     step inputs ``w``, ``a``, corrected with the bias rollout ``traj``
     (:func:`rolled_bias`) as stage 3 sees it; None when no window fits."""
     dtype = model.cfg.torch_dtype
-    dt_s = float(np.median(np.concatenate([q.dt for q in seqs])))
-    n = max(int(round(horizon_s / dt_s)), 1)
+    n = horizon_samples(seqs, horizon_s)
     ch = make_chunks(seqs, n, n, dtype)
     if not len(ch.seq):
         return None

@@ -67,15 +67,12 @@ def run(args: argparse.Namespace) -> int:
     raw_train = [load_sequence(p) for p in args.train] if args.train else None
     scheme = resolve_integration(args.integration, args.model)
     model = ModelBinding(args.model, mode, raw_data + (raw_train or []), scheme)
-    # The model's own fixed calibration (folded effects) first: what its stages read.
-    data = [model.calibrate(s) for s in raw_data]
-    train = [model.calibrate(s) for s in raw_train] if raw_train else None
     opts = pipeline.Options(trace_window_s=args.window, segment_s=args.segment,
                             alpha=args.alpha)
     name = (mode if mode == "raw" else f"{mode} ({args.model})") + f", {scheme} integration"
     vio = None
     if args.vision:
-        if args.vision.startswith("tracks:") and len(data) > 1:
+        if args.vision.startswith("tracks:") and len(raw_data) > 1:
             raise DataError("--vision", "a track file belongs to one sequence; pass one --data")
         from lbdu_gtsam.options import CameraOptions, EstimatorOptions
         options = (EstimatorOptions() if args.sigma_px is None else
@@ -84,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
             args.vision, tuple(e.strip() for e in args.estimators.split(",") if e.strip()),
             args.seed, args.duration, options, args.alpha, scheme)
         vio = innovations.Estimators(vo, args.model, mode, {s.name: s for s in raw_data})
-    d = pipeline.diagnose(data, train, opts, model, name, vio, model.gravity_mps2)
+    d = pipeline.diagnose_raw(raw_data, raw_train, opts, model, name, vio)
     if args.write_model:
         from lbdu_gtsam.diagnose import fold, loop
         fold.write_model(args.model, args.write_model, d.fix, args.retrain)

@@ -94,9 +94,7 @@ def run_case(seq: Sequence, name: str | None, value: float, m_dir: Path, work: P
 
     s = plant(seq, name, value)
     binding = ModelBinding(m_dir, "learned", [s])
-    # The residuals read the samples M's own calibration corrected, as `lbdu diagnose` does.
-    d = pipeline.diagnose([binding.calibrate(s)], None, pipeline.Options(), binding, "learned",
-                          gravity=binding.gravity_mps2)
+    d = pipeline.diagnose_raw([s], None, pipeline.Options(), binding, "learned")
     m2 = fold.write_model(m_dir, work / f"m2_{name or 'control'}", d.fix)
     split = pipeline._split([s], None)
     runs = [e for vo in vos for q, t in split.held_out

@@ -47,6 +47,7 @@ from lbdu_gtsam.progress import progress
 from lbdu_gtsam.types import GRAVITY_MPS2, Sequence
 
 if TYPE_CHECKING:
+    from lbdu_gtsam.diagnose.bindings import ModelBinding
     from lbdu_gtsam.diagnose.innovations import Estimators
 
 ModelFactory = Callable[[Sequence], InputModel]
@@ -296,6 +297,17 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
     if vio is not None:
         doc["vio"], doc["before_after_vio"] = _vio_sections(vio, data, calib, split)
     return Diagnosis(doc, calib, problem, sel, fix)
+
+
+def diagnose_raw(data: list[Sequence], train: list[Sequence] | None, opts: Options,
+                 binding: ModelBinding, model_name: str, vio: Estimators | None = None
+                 ) -> Diagnosis:
+    """:func:`diagnose` of raw sequences under ``binding``: each sequence with the
+    model's fixed calibration (folded effects) removed first, the residuals integrated
+    with the model's gravity, as the model's stages read them."""
+    fix = binding.calibrate
+    return diagnose([fix(s) for s in data], [fix(s) for s in train] if train else None, opts,
+                    binding, model_name, vio, binding.gravity_mps2)
 
 
 @dataclass(frozen=True)
