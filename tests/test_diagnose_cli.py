@@ -31,3 +31,20 @@ def test_folder_that_is_not_a_model_directory_is_a_one_line_error(tmp_path, caps
     assert main(["diagnose", "--data", str(seq), "--mode", "linear",
                  "--out", str(tmp_path / "out")]) == 2
     assert "needs --model" in capsys.readouterr().err
+
+
+def test_second_ground_truth_must_be_another_file(tmp_path, capsys):
+    seq = write_imu_only(tmp_path)
+    gt = seq / "mav0" / "state_groundtruth_estimate0"
+    gt.mkdir()
+    t = 10**18 + np.arange(400) * 5_000_000
+    rows = [f"{k},0,0,0,1,0,0,0,0,0,0,0,0,0,0,0,0" for k in t]
+    (gt / "data.csv").write_text("#t,px,py,pz,qw,qx,qy,qz,vx,vy,vz,bwx,bwy,bwz,bax,bay,baz\n"
+                                 + "\n".join(rows) + "\n")
+    for source, says in (("csv", "the ground truth the sequence was loaded with"),
+                         ("tum", "not found")):
+        out = tmp_path / f"out-{source}"
+        assert main(["diagnose", "--data", str(seq), "--second-gt", source,
+                     "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and says in err, err

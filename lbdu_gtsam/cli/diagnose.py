@@ -47,6 +47,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--retrain", action="store_true",
                    help="with --write-model: continue M's training stages on the corrected "
                    "measurements of its training split (as `lbdu train --init M2`)")
+    p.add_argument("--second-gt", choices=["csv", "tum", "mocap"],
+                   help="a second, independent ground truth of each --data sequence (that file "
+                   "of its folder): split the claims' residuals into the IMU's error and each "
+                   "reference's (three-cornered hat)")
     p.add_argument("--json", action="store_true", help="print diagnosis.json to stdout")
     p.set_defaults(func=run)
 
@@ -81,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
             args.vision, tuple(e.strip() for e in args.estimators.split(",") if e.strip()),
             args.seed, args.duration, options, args.alpha, scheme)
         vio = innovations.Estimators(vo, args.model, mode, {s.name: s for s in raw_data})
-    d = pipeline.diagnose_raw(raw_data, raw_train, opts, model, name, vio)
+    second = _second_gt(args.data, raw_data, args.second_gt) if args.second_gt else None
+    d = pipeline.diagnose_raw(raw_data, raw_train, opts, model, name, vio, second)
     if args.write_model:
         from lbdu_gtsam.diagnose import fold, loop
         fold.write_model(args.model, args.write_model, d.fix, args.retrain)
@@ -101,6 +106,25 @@ def run(args: argparse.Namespace) -> int:
             print("VIO before/after the fix:", report.vio_fix_summary(d.json["before_after_vio"]))
         print("accepted effects:", ", ".join(d.json["accepted"]) or "none")
     return 0
+
+
+def _second_gt(paths: list[str], seqs: list, source: str) -> dict:
+    """``--second-gt``: that ground-truth file of each --data folder, which must differ
+    from the one the sequence was loaded with."""
+    import numpy as np
+
+    from lbdu_gtsam.errors import DataError
+    from lbdu_gtsam.io.asl import load_groundtruth
+
+    out = {}
+    for path, seq in zip(paths, seqs):
+        gt = load_groundtruth(path, gt=source)
+        if (len(gt.t_ns) == len(seq.gt.t_ns) and np.array_equal(gt.t_ns, seq.gt.t_ns)
+                and np.allclose(gt.q_WB_wxyz, seq.gt.q_WB_wxyz)):
+            raise DataError("--second-gt", f"{path}: '{source}' is the ground truth the "
+                            "sequence was loaded with; expected the other, independent one")
+        out[seq.name] = gt
+    return out
 
 
 def _check_fold_args(args: argparse.Namespace, mode: str) -> None:

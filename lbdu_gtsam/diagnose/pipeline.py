@@ -33,18 +33,18 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from lbdu_gtsam.diagnose import stats
+from lbdu_gtsam.diagnose import reference, stats
 from lbdu_gtsam.diagnose.calibration import GRAVITY_TERM, ImuCalibration
 from lbdu_gtsam.diagnose.candidates import CANDIDATES
 from lbdu_gtsam.fixed_calibration import FixedCalibration, FoldedEffect
 from lbdu_gtsam.diagnose.regression import (GateRow, Selection, forward_select,
                                             held_out_gate, joint_estimates, nested_tests)
 from lbdu_gtsam.diagnose.residuals import (InputModel, RawInputs, gt_at_imu, window_residuals,
-                                           window_starts)
+                                           window_starts, window_steps)
 from lbdu_gtsam.diagnose.trace import (TraceProblem, default_candidates, segment_biases,
                                        seq_windows, stack)
 from lbdu_gtsam.progress import progress
-from lbdu_gtsam.types import GRAVITY_MPS2, Sequence
+from lbdu_gtsam.types import GRAVITY_MPS2, GroundTruth, Sequence
 
 if TYPE_CHECKING:
     from lbdu_gtsam.diagnose.bindings import ModelBinding
@@ -72,10 +72,6 @@ class Options:
     candidates: tuple[str, ...] | None = None
 
 
-def _steps(seq: Sequence, window_s: float) -> int:
-    return max(2, int(round(window_s * seq.imu.rate_hz)))
-
-
 def with_imu(seq: Sequence, calib: ImuCalibration | None, span: tuple[int, int] | None = None
              ) -> Sequence:
     """``seq`` restricted to the sample ``span`` and with ``calib`` applied."""
@@ -90,8 +86,9 @@ def trace(seqs: list[Sequence], opts: Options = Options(), model: ModelFactory =
     """Stacked tracing problem of ``seqs`` and its forward selection; ``gravity``
     (m/s^2) the magnitude the residuals integrate with."""
     cands = default_candidates(None if opts.candidates is None else list(opts.candidates))
-    wins = [seq_windows(s, model(s), _steps(s, opts.trace_window_s), opts.segment_s, cands,
-                        gravity=gravity) for s in progress(seqs, "diagnose: trace", unit="seq")]
+    wins = [seq_windows(s, model(s), window_steps(s, opts.trace_window_s), opts.segment_s,
+                        cands, gravity=gravity)
+            for s in progress(seqs, "diagnose: trace", unit="seq")]
     problem = stack(wins, cands)
     return problem, forward_select(problem.design, opts.alpha, opts.max_effects)
 
@@ -124,7 +121,7 @@ class SegmentBias:
 
 
 def _windows(seq: Sequence, window_s: float) -> tuple[np.ndarray, int]:
-    L = _steps(seq, window_s)
+    L = window_steps(seq, window_s)
     return window_starts(gt_at_imu(seq).ok, L), L
 
 
@@ -248,10 +245,14 @@ class Diagnosis:
 def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
              opts: Options = Options(), model: ModelFactory = raw_model,
              model_name: str = "raw", vio: Estimators | None = None,
-             gravity: float = GRAVITY_MPS2) -> Diagnosis:
+             gravity: float = GRAVITY_MPS2,
+             second_gt: dict[str, GroundTruth] | None = None) -> Diagnosis:
     """The whole loop (module docstring). ``data``/``train`` need ground truth.
     ``vio``: the estimators to run with vision, or None; ``gravity``: the model's
-    gravity magnitude, m/s^2 (a folded ``gravity_magnitude``, else 9.81)."""
+    gravity magnitude, m/s^2 (a folded ``gravity_magnitude``, else 9.81);
+    ``second_gt``: a second, independent ground truth per data sequence name, to split
+    the claims' residuals between the IMU and the references
+    (:mod:`~lbdu_gtsam.diagnose.reference`)."""
     problem, sel = trace(data, opts, model, gravity)
     accepted = {t.name for t in sel.accepted}
     first = sel.tests[0] if sel.tests else []
@@ -294,20 +295,25 @@ def diagnose(data: list[Sequence], train: list[Sequence] | None = None,
         "vio": "not run (no --vision): open-loop IMU integration only",
         "before_after_vio": "not run (no --vision)",
     }
+    if second_gt:
+        rows = reference.reference_split(data, second_gt, CLAIM_WINDOWS_S, bias_data, model,
+                                         gravity)
+        doc["reference_split"] = rows
+        doc["claims"] = doc["claims"] + reference.claims(rows)
     if vio is not None:
         doc["vio"], doc["before_after_vio"] = _vio_sections(vio, data, calib, split)
     return Diagnosis(doc, calib, problem, sel, fix)
 
 
 def diagnose_raw(data: list[Sequence], train: list[Sequence] | None, opts: Options,
-                 binding: ModelBinding, model_name: str, vio: Estimators | None = None
-                 ) -> Diagnosis:
+                 binding: ModelBinding, model_name: str, vio: Estimators | None = None,
+                 second_gt: dict[str, GroundTruth] | None = None) -> Diagnosis:
     """:func:`diagnose` of raw sequences under ``binding``: each sequence with the
     model's fixed calibration (folded effects) removed first, the residuals integrated
     with the model's gravity, as the model's stages read them."""
     fix = binding.calibrate
     return diagnose([fix(s) for s in data], [fix(s) for s in train] if train else None, opts,
-                    binding, model_name, vio, binding.gravity_mps2)
+                    binding, model_name, vio, binding.gravity_mps2, second_gt)
 
 
 @dataclass(frozen=True)

@@ -107,8 +107,32 @@ def markdown(d: Diagnosis) -> str:
             rms = ", ".join(f"{a['rms']:.3g}" for a in b["axes"])
             out.append(f"| {st['window_s']:g} | e_{name} | {b['chi2_per_dof']:.3g} | "
                        f"{b['verdict']} | {lb} | {rms} |")
+    out += _reference_split(j.get("reference_split"))
     out += ["", "## Figures", ""] + [f"![{Path(n).stem}]({n})" for n in j.get("plots", [])]
     return "\n".join(out) + "\n"
+
+
+def _reference_split(rows: list[dict] | None) -> list[str]:
+    """The three-cornered hat table (``--second-gt``), or nothing."""
+    if not rows:
+        return []
+    out = ["", "## The IMU's error and the references' (two ground truths)", "",
+           "Residuals of the same windows against the primary and the second ground truth; "
+           "what they share is the IMU's (three-cornered hat; n/a: a negative variance "
+           "estimate). Claim: the model's covariance without the ground-truth floor; "
+           "ratios: variances summed over the axes.", "",
+           "| window s | block | rms vs primary (x,y,z) | IMU sigma (hat) | primary ref sigma | "
+           "second ref sigma | claimed sigma | primary/claim | IMU/claim |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    f = lambda v: ", ".join("n/a" if x != x else f"{x:.3g}" for x in v)  # noqa: E731
+    for e in rows:
+        for name, b in e["blocks"].items():
+            out.append(f"| {e['window_s']:g} | e_{name} | {f(b['rms_primary'])} | "
+                       f"{f(b['sigma_imu'])} | {f(b['sigma_primary_ref'])} | "
+                       f"{f(b['sigma_second_ref'])} | {f(b['sigma_claim'])} | "
+                       f"{b['primary_over_claim']:.3g} | {b['imu_over_claim']:.3g} ± "
+                       f"{b['imu_over_claim_se']:.2g} |")
+    return out
 
 
 def _num(x: float | None, fmt: str = ".3f") -> str:

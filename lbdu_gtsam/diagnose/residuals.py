@@ -74,6 +74,11 @@ def gt_at_imu(seq: Sequence) -> GtAtImu:
     return GtAtImu(R, v, g.p_WB, ok)
 
 
+def window_steps(seq: Sequence, window_s: float) -> int:
+    """Steps of a ``window_s`` window at the sequence's IMU rate (at least 2)."""
+    return max(2, int(round(window_s * seq.imu.rate_hz)))
+
+
 def window_starts(ok: np.ndarray, length: int, i_begin: int = 0, i_end: int | None = None
                   ) -> np.ndarray:
     """Start indices of back-to-back windows of ``length`` steps whose samples are all

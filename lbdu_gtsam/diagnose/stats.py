@@ -148,3 +148,34 @@ def spectrum(x: np.ndarray, rate_hz: float) -> Spectrum:
     x = np.asarray(x, float)
     f, p = signal.welch(x - x.mean(), fs=rate_hz, nperseg=min(len(x), 64))
     return Spectrum(f, p)
+
+
+@dataclass(frozen=True)
+class Hat:
+    """Three-cornered hat of two residual series against two references, per column.
+
+    ``r_a = e + x_a`` and ``r_b = e + x_b`` share the sensor's error ``e``; with ``x_a``,
+    ``x_b`` and ``e`` independent, ``E[r_a r_b] = var(e)`` and the rest of each series'
+    second moment is its reference's (the pairwise form of Gray and Allan's hat).
+    Second moments are uncentred, as a chi^2 is. ``se_sensor``: the standard error of
+    ``var_sensor`` (Newey-West over rows). A negative variance is estimation noise, or
+    references whose errors are correlated with the sensor's.
+    """
+
+    n: int
+    var_sensor: np.ndarray   # (k,)
+    var_ref_a: np.ndarray
+    var_ref_b: np.ndarray
+    se_sensor: np.ndarray
+
+
+def three_cornered_hat(r_a: np.ndarray, r_b: np.ndarray, series: np.ndarray | None = None
+                       ) -> Hat:
+    """:class:`Hat` of paired residual rows ``r_a``, ``r_b`` (n,k)."""
+    r_a, r_b = np.asarray(r_a, float), np.asarray(r_b, float)
+    prod = r_a * r_b
+    var_e = prod.mean(0)
+    n = len(prod)
+    lrv = np.diag(long_run_covariance(prod - var_e, newey_west_lags(n), series)) / n
+    return Hat(n, var_e, (r_a ** 2).mean(0) - var_e, (r_b ** 2).mean(0) - var_e,
+               np.sqrt(lrv / n))
