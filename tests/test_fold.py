@@ -195,6 +195,13 @@ def test_planted_gyro_scale_loop_through_write_model(planted_run, tmp_path):
     assert "first half" in eff[0]["fitted_on"]["split"]
     assert meta["folded"]["from_model"] == str(root / "m")
     assert load_model(m2).calibration.effects[0].value == tuple(est)
+    # The binding calibrates each sequence once: callers that calibrate again get the
+    # same corrected samples (which its model cache knows), not a recomputation.
+    planted = load_sequence(root / "planted")
+    b2 = ModelBinding(m2, "learned", [planted])
+    once = b2.calibrate(planted)
+    assert b2.calibrate(planted).imu is once.imu
+    assert not np.array_equal(once.imu.gyro_radps, planted.imu.gyro_radps)
     doc = json.loads((tmp_path / "d" / "diagnosis.json").read_text())["loop"]
     assert "gyro_scale" in doc["before"]["accepted"]
     assert "gyro_scale" not in doc["after"]["accepted"]

@@ -125,6 +125,10 @@ class ModelBinding:
             # the binding is the model's stages alone.
             self.calibration, self.model.calibration = self.model.calibration, FixedCalibration()
             self.gt_var = _gt_floor(model_dir) if mode == "learned" else None
+        # Raw samples id -> (those samples, their calibration): the raw samples are kept
+        # with the entry so the id is never reused; calibrating the same samples again
+        # (the callers do) returns the same calibrated samples, which the cache knows.
+        self._calibrated: dict[int, tuple[object, object]] = {}
         self._full = {s.name: self.calibrate(s) for s in sequences}
         self._cache: dict[int, tuple[object, InputModel]] = {}
         self._full_bias: dict[str, np.ndarray] = {}
@@ -143,11 +147,15 @@ class ModelBinding:
         before the pipeline (raw mode: the model is not used, ``seq`` itself)."""
         if self.model is None or not self.calibration.effects:
             return seq
-        self.model.calibration = self.calibration
-        try:
-            return dataclasses.replace(seq, imu=calibrated_imu(self.model, seq.imu))
-        finally:
-            self.model.calibration = FixedCalibration()
+        hit = self._calibrated.get(id(seq.imu))
+        if hit is None:
+            self.model.calibration = self.calibration
+            try:
+                hit = (seq.imu, calibrated_imu(self.model, seq.imu))
+            finally:
+                self.model.calibration = FixedCalibration()
+            self._calibrated[id(seq.imu)] = hit
+        return dataclasses.replace(seq, imu=hit[1])
 
     def __call__(self, seq: Sequence) -> InputModel:
         hit = self._cache.get(id(seq.imu))
