@@ -200,7 +200,7 @@ def time_horizons(model, seqs: list, preset, reference: bool, steps: int
     from lbdu_gtsam.types import EUROC_NOISE
 
     model = copy.deepcopy(model)
-    gt_log_var = torch.nn.Parameter(torch.tensor(trainer.GT_LOG_VAR0, dtype=torch.float64))
+    gt_log_var = trainer.new_gt_log_var(torch.float64)
     w0, c0 = time.perf_counter(), time.process_time()
     sets, _ = trainer.horizon_stage_start(model, seqs, EUROC_NOISE, preset, gt_log_var, fresh=True)
     w_stage, c_stage = time.perf_counter() - w0, time.process_time() - c0

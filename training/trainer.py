@@ -127,6 +127,13 @@ GT_LOG_VAR0 = tuple(2 * np.log(np.repeat([1e-3, 1e-2, 1e-3], 3)))
 # Start of the tuned fit's start-bias error: 1e-3 rad/s, 1e-2 m/s^2 per axis.
 B0_SIGMA0 = np.repeat([1e-3, 1e-2], 3)
 
+
+def new_gt_log_var(dtype: torch.dtype) -> torch.nn.Parameter:
+    """The ground-truth floor's (9,) log-variances as a trainable parameter at
+    :data:`GT_LOG_VAR0` (stage 3 fits it beside the net)."""
+    return torch.nn.Parameter(torch.tensor(GT_LOG_VAR0, dtype=dtype))
+
+
 PRESETS = {
     "paper": Preset(width=512, window=16, batch=1000, lr=5e-3, epochs=1600, lambda_g=1e-10,
                     lambda_a=1e-12, noise_window=40, noise_batch=64, noise_lr=1e-3,
@@ -588,7 +595,7 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     torch.manual_seed(seed)
     model = new_model(seqs, preset, noise, dataset, ode_input, Integration.parse(integration))
     dtype = model.cfg.torch_dtype
-    gt_log_var = torch.nn.Parameter(torch.tensor(GT_LOG_VAR0, dtype=dtype))
+    gt_log_var = new_gt_log_var(dtype)
     if init is not None:
         _load_bias_stages(model, Path(init))
         seqs = _fold_calibration(model, seqs, Path(init))
