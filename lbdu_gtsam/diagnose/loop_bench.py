@@ -118,33 +118,39 @@ def table(control: CaseResult, cases: list[CaseResult]) -> tuple[list[str], bool
            + " | ".join(f"{e} APE m, median over seeds: M clean / M planted / M2 planted "
                         "(median paired change vs M clean; vs M2 clean)" for e in ESTIMATORS)
            + " | pass |", "|---|---|---|---|" + "---|" * len(ESTIMATORS) + "---|"]
-    ok_all = True
-    for c in cases:
-        rel = max(abs(v / c.planted - 1.0) for v in c.size_axes)
-        back = [median_ratio(c.ape_m2[e], control.ape_m[e]) for e in ESTIMATORS]
-        checks = [c.ranked_first == c.effect, rel <= SIZE_TOL,
-                  all(abs(b) <= APE_BACK_TOL for b in back)]
-        ok_all &= all(checks)
-        vs_loop = [median_ratio(c.ape_m2[e], control.ape_m2[e]) for e in ESTIMATORS]
-        cells = [f"{np.median(control.ape_m[e]):.4f} / {np.median(c.ape_m[e]):.4f} / "
-                 f"{np.median(c.ape_m2[e]):.4f} "
-                 f"({100 * b:+.1f} %; {100 * x:+.1f} %)"
-                 for e, b, x in zip(ESTIMATORS, back, vs_loop)]
-        out.append(f"| {c.effect}={c.planted:g} | {c.ranked_first} ({c.planted_rank}) "
-                   f"{'PASS' if checks[0] else 'FAIL'} | "
-                   + ", ".join(f"{v:.4g}" for v in c.size_axes)
-                   + f" | {100 * rel:.1f} % {'PASS' if checks[1] else 'FAIL'} | "
-                   + " | ".join(cells) + f" {'PASS' if checks[2] else 'FAIL'} | "
-                   + ("PASS" if all(checks) else "FAIL") + " |")
+    rows = [_case_row(c, control) for c in cases] + [_control_row(control)]
+    return out + [r for r, _ in rows], all(ok for _, ok in rows)
+
+
+def _case_row(c: CaseResult, control: CaseResult) -> tuple[str, bool]:
+    """One planted case: ranked first, sized within SIZE_TOL, M2's APE back near M clean."""
+    rel = max(abs(v / c.planted - 1.0) for v in c.size_axes)
+    back = [median_ratio(c.ape_m2[e], control.ape_m[e]) for e in ESTIMATORS]
+    checks = [c.ranked_first == c.effect, rel <= SIZE_TOL,
+              all(abs(b) <= APE_BACK_TOL for b in back)]
+    vs_loop = [median_ratio(c.ape_m2[e], control.ape_m2[e]) for e in ESTIMATORS]
+    cells = [f"{np.median(control.ape_m[e]):.4f} / {np.median(c.ape_m[e]):.4f} / "
+             f"{np.median(c.ape_m2[e]):.4f} ({100 * b:+.1f} %; {100 * x:+.1f} %)"
+             for e, b, x in zip(ESTIMATORS, back, vs_loop)]
+    verdict = ["PASS" if ok else "FAIL" for ok in checks]
+    row = (f"| {c.effect}={c.planted:g} | {c.ranked_first} ({c.planted_rank}) {verdict[0]} | "
+           + ", ".join(f"{v:.4g}" for v in c.size_axes)
+           + f" | {100 * rel:.1f} % {verdict[1]} | " + " | ".join(cells) + f" {verdict[2]} | "
+           + ("PASS" if all(checks) else "FAIL") + " |")
+    return row, all(checks)
+
+
+def _control_row(control: CaseResult) -> tuple[str, bool]:
+    """The negative control: M2 of the unplanted data changes its APE by < CONTROL_TOL."""
     change = [median_ratio(control.ape_m2[e], control.ape_m[e]) for e in ESTIMATORS]
-    ok_c = all(abs(x) < CONTROL_TOL for x in change)
-    ok_all &= ok_c
-    out.append(f"| control (unplanted; accepted: {', '.join(control.accepted) or 'none'}) | "
-               f"{control.ranked_first} | – | – | "
-               + " | ".join(f"{np.median(control.ape_m[e]):.4f} / – / {np.median(control.ape_m2[e]):.4f} "
-                            f"({100 * x:+.1f} %)" for e, x in zip(ESTIMATORS, change))
-               + f" | {'PASS' if ok_c else 'FAIL'} |")
-    return out, ok_all
+    ok = all(abs(x) < CONTROL_TOL for x in change)
+    row = (f"| control (unplanted; accepted: {', '.join(control.accepted) or 'none'}) | "
+           f"{control.ranked_first} | – | – | "
+           + " | ".join(f"{np.median(control.ape_m[e]):.4f} / – / "
+                        f"{np.median(control.ape_m2[e]):.4f} ({100 * x:+.1f} %)"
+                        for e, x in zip(ESTIMATORS, change))
+           + f" | {'PASS' if ok else 'FAIL'} |")
+    return row, ok
 
 
 def bench_loop(args: argparse.Namespace) -> int:
