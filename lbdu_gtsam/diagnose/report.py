@@ -79,8 +79,10 @@ def markdown(d: Diagnosis) -> str:
            f"{j['method']['nuisance']}; {j['method']['test']} at alpha = {j['method']['alpha']}.",
            "", f"- {MODE_TERMS}", f"- {OPEN_LOOP_TERMS}", f"- {VIO_TERMS}",
            "", "## Claims", ""] + [f"- {c}" for c in j["claims"]] + [
-           "", "Ground-truth error is not part of the model's covariance, so a FAILS at short "
-           "windows can be the reference's noise rather than the IMU's.", "",
+           "", "Ground-truth error is not part of the model's covariance (beyond the floor "
+           "training fitted, under a learned model), so a FAILS can be the reference's error "
+           "rather than the IMU's; with a second, independent ground truth `--second-gt` "
+           "splits the two.", "",
            "## Accepted effects and the fix", ""] + fix_lines(j) + [
            "", "| sequence | horizon s | AOE before deg | AOE after deg | APE before m | APE after m |",
            "|---|---|---|---|---|---|"]
