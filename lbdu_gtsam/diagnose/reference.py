@@ -6,8 +6,9 @@ whose orientation error is correlated over seconds), a chi^2 above 1 can be the
 reference's. With a second, independent ground truth of the same sequence (EuRoC
 V1_01 has two), the same windows' residuals against both split the variance three
 ways (:func:`~lbdu_gtsam.diagnose.stats.three_cornered_hat`): the IMU's share is what
-the two residual series have in common, and the model's claim is compared with that
-share, per axis and window length, the ground-truth floor left out of the claim.
+the two residual series have in common (both use the per-segment bias fitted against
+the primary, so that fit's error counts as the IMU's), and the model's claim is compared
+with that share, per axis and window length, the ground-truth floor left out of the claim.
 
 A constant rotation between the two references' body frames (EuRoC V1_01's original
 pose is 1.4 degrees off the re-estimate's) would grow with the rotation in each window
