@@ -200,7 +200,7 @@ def parse_models(specs: list[str] | None) -> dict[str, str]:
 
 
 def _needs_model(exp: Experiment) -> bool:
-    return any(b in ("learned", "linear") or n in ("learned", "tuned") for b, n in exp.modes)
+    return any(b in ("learned", "linear") or n != "fixed" for b, n in exp.modes)
 
 
 def git_state(root: Path) -> dict:

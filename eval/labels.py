@@ -10,7 +10,9 @@ RAW_TUNED = ("raw", "tuned")
 LEARNED_TUNED = ("learned", "tuned")
 MODE_LABELS = {RAW_FIXED: "Raw+Fixed", ("learned", "fixed"): "Learned+Fixed",
                ("raw", "learned"): "Raw+Learned", LEARNED_LEARNED: "Learned+Learned",
-               RAW_TUNED: "Raw+Tuned", LEARNED_TUNED: "Learned+Tuned"}
+               RAW_TUNED: "Raw+Tuned", LEARNED_TUNED: "Learned+Tuned",
+               ("raw", "learned-floored"): "Raw+Floored",
+               ("learned", "learned-floored"): "Learned+Floored"}
 
 
 def short_name(sequence: str) -> str:

@@ -61,10 +61,13 @@ class BiasMode(Choice):
 
 class NoiseMode(Choice):
     """'fixed': datasheet noise densities; 'learned': the learned uncertainty model;
-    'tuned': the 12 constants fitted on the train split (:mod:`lbdu_gtsam.tuned_noise`)."""
+    'tuned': the 12 constants fitted on the train split (:mod:`lbdu_gtsam.tuned_noise`);
+    'learned-floored': the learned white densities, never below the tuned ones (the net
+    may only add uncertainty to the tuned baseline), with the learned walk."""
     FIXED = "fixed"
     LEARNED = "learned"
     TUNED = "tuned"
+    LEARNED_FLOORED = "learned-floored"
 
 
 class InitMode(Choice):

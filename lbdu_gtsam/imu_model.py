@@ -250,8 +250,9 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
     """Bind a model to one sequence.
 
     ``bias``: 'raw' (random walk, f = 0) or 'learned' (the ODE); ``noise``: 'fixed'
-    (datasheet ``noise_params``), 'learned' (the uncertainty net) or 'tuned' (the
-    model directory's fitted constants, :mod:`lbdu_gtsam.tuned_noise`). ``model`` is a
+    (datasheet ``noise_params``), 'learned' (the uncertainty net), 'tuned' (the
+    model directory's fitted constants, :mod:`lbdu_gtsam.tuned_noise`) or
+    'learned-floored' (the net's white densities floored at the tuned ones). ``model`` is a
     model directory (``lbdu train``) or a loaded :class:`~lbdu_gtsam.models.ImuModel`
     (for 'tuned' one with a ``tuned_noise`` attribute); it may be None only for 'raw' +
     'fixed'. The bias diffusion is the datasheet value except with 'tuned', whose walk
@@ -272,7 +273,7 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
         return bind_raw(imu, noise_params, integration)
     if model is None:
         raise ValueError(f"bias={bias!r}, noise={noise!r} needs a model directory")
-    tuned = _tuned_noise(model) if noise == "tuned" else None
+    tuned = _tuned_noise(model) if noise in ("tuned", "learned-floored") else None
     if isinstance(model, (str, Path)):
         from lbdu_gtsam.model_dir import load_model
         model = load_model(model)
@@ -286,12 +287,16 @@ def bind(imu: ImuSamples, model: "str | Path | ImuModel | None", *, bias: str = 
 def _densities(model: ImuModel, imu: ImuSamples, noise: str, noise_params: ImuNoise,
                tuned) -> tuple[np.ndarray, np.ndarray]:
     """(N, 6) white densities and (6,) walk densities of ``noise`` (:func:`bind`):
-    the tuned constants, the net's (with its walk when it learned one) or the datasheet's."""
-    if tuned is not None:
+    the tuned constants, the net's (with its walk when it learned one; 'learned-floored':
+    its white densities at or above the tuned ones) or the datasheet's."""
+    if noise == "tuned":
         return np.tile(tuned.white_psd, (len(imu), 1)), tuned.walk_psd
-    if noise == "learned":
+    if noise in ("learned", "learned-floored"):
         walk = learned_walk_psd(model)
-        return learned_noise_psd(model, imu), bias_walk_psd(noise_params) if walk is None else walk
+        psd = learned_noise_psd(model, imu)
+        if noise == "learned-floored":
+            psd = np.maximum(psd, tuned.white_psd)
+        return psd, bias_walk_psd(noise_params) if walk is None else walk
     return fixed_noise_psd(noise_params, len(imu)), bias_walk_psd(noise_params)
 
 

@@ -65,3 +65,21 @@ def test_a_model_without_tuned_noise_says_so_in_one_line(tuned_dir, tmp_path, ca
     (old / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(DataError, match="tuned_noise.white_psd"):
         read_tuned_noise(old)
+
+
+def test_learned_floored_is_the_net_never_below_the_tuned_constants():
+    """``--noise learned-floored``: per sample and axis the larger of the net's density
+    and the tuned one; the net's own where it is above; the learned walk. The shipped
+    TUM-VI net sits below its tuned gyro constants most of the time, so both cases occur."""
+    from lbdu_gtsam.pretrained import resolve_model
+
+    seq = simulate(preset="tumvi-like", duration_s=5, seed=2)
+    model = resolve_model("tumvi")
+    learned = bind(seq.imu, model, bias="raw", noise="learned", noise_params=seq.noise)
+    floored = bind(seq.imu, model, bias="raw", noise="learned-floored", noise_params=seq.noise)
+    tuned = read_tuned_noise(model)
+    np.testing.assert_array_equal(floored.noise_psd,
+                                  np.maximum(learned.noise_psd, tuned.white_psd))
+    below = learned.noise_psd < tuned.white_psd
+    assert below.any() and (~below).any()
+    np.testing.assert_array_equal(floored.bias_walk_psd, learned.bias_walk_psd)
