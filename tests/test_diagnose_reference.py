@@ -1,7 +1,7 @@
 """Splitting a residual between the IMU and two ground truths (``--second-gt``).
 
 Closed forms: the three-cornered hat of independent series recovers each variance;
-in a simulation whose two references carry planted orientation errors (random walks
+in a simulation whose two references carry planted orientation errors (Gauss-Markov
 in the body frame, the second also rotated by a planted body rotation), the IMU's
 share equals the datasheet claim the simulator used, while the chi^2 against one
 reference alone reads several times overconfident.

@@ -26,8 +26,8 @@ import numpy as np
 
 from lbdu_gtsam import so3
 from lbdu_gtsam.diagnose import stats
-from lbdu_gtsam.diagnose.residuals import (InputModel, gt_at_imu, window_residuals, window_starts,
-                                           window_steps)
+from lbdu_gtsam.diagnose.residuals import (GtAtImu, InputModel, gt_at_imu, window_residuals,
+                                           window_starts, window_steps)
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.types import GRAVITY_MPS2, GroundTruth, Sequence
 
@@ -72,12 +72,27 @@ def _without_floor(m: InputModel) -> InputModel:
     return bare
 
 
-def _paired(seq: Sequence, second: GroundTruth, window_s: float, bias, model, gravity: float):
+@dataclasses.dataclass(frozen=True)
+class _Pair:
+    """One sequence against both references: ``seq_b`` is ``seq`` with the (aligned)
+    second ground truth, the same samples (so the model's cache holds); ``gt_a``,
+    ``gt_b`` each reference at the IMU stamps."""
+
+    seq: Sequence
+    seq_b: Sequence
+    gt_a: GtAtImu
+    gt_b: GtAtImu
+
+
+def _pair(seq: Sequence, second: GroundTruth) -> _Pair:
+    seq_b = dataclasses.replace(seq, gt=second)
+    return _Pair(seq, seq_b, gt_at_imu(seq), gt_at_imu(seq_b))
+
+
+def _paired(pair: _Pair, window_s: float, bias, model, gravity: float):
     """Residual rows (W,9) against the primary and the second reference, the claimed
     variances (W,9), for back-to-back windows both references cover."""
-    gt_a = gt_at_imu(seq)
-    seq_b = dataclasses.replace(seq, gt=second)   # same samples: the model's cache holds
-    gt_b = gt_at_imu(seq_b)
+    seq, seq_b, gt_a, gt_b = pair.seq, pair.seq_b, pair.gt_a, pair.gt_b
     L = window_steps(seq, window_s)
     starts = window_starts(gt_a.ok & gt_b.ok, L)
     m = _without_floor(model(seq))
@@ -103,14 +118,15 @@ def reference_split(seqs: list[Sequence], second_gt: dict[str, GroundTruth],
     missing = [s.name for s in seqs if s.name not in second_gt]
     if missing:
         raise DataError("--second-gt", f"no second ground truth for {', '.join(missing)}")
-    second, R_12 = {}, {}
+    pairs, R_12 = [], {}
     for s in seqs:
-        second[s.name], R_12[s.name] = aligned(s.gt, second_gt[s.name])
+        second, R_12[s.name] = aligned(s.gt, second_gt[s.name])
+        pairs.append(_pair(s, second))
     out = []
     for w in windows_s:
         ra, rb, cv, ser = [], [], [], []
-        for i, s in enumerate(seqs):
-            a, b, c = _paired(s, second[s.name], w, bias, model, gravity)
+        for i, pair in enumerate(pairs):
+            a, b, c = _paired(pair, w, bias, model, gravity)
             ra.append(a), rb.append(b), cv.append(c), ser.append(np.full(len(a), i))
         ra, rb, cv, ser = (np.concatenate(x) for x in (ra, rb, cv, ser))
         hat = stats.three_cornered_hat(ra, rb, ser)
