@@ -441,3 +441,40 @@ def test_bench_times_the_multi_horizon_stage3_training_runs(tiny, tmp_path):
     ref_rows = {r.stage: r for r in rows if r.kernels == "reference"}
     assert bench.trained_stages(rows) == {"gyro", "accel", bench.HORIZONS}
     assert bench.weighted([r for r in rows if r.kernels == "default"], ref_rows) == (2.0, 2.0)
+
+
+def test_early_stopping_holds_out_the_tail_and_ends_at_the_best_epoch(tiny, tmp_path):
+    from lbdu_gtsam.training.trainer import tail_chunks
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    pre = replace(PRESETS["cpu-quick"], width=8, epochs=6, lr=5e-2, noise_epochs=1,
+                  noise_batch=4, noise_hidden=4, gyro_window=80, gyro_batch=4)
+    kw = dict(stages=["gyro"], preset=pre, noise=EUROC_NOISE, dataset="euroc", seed=3,
+              progress=False, val_fraction=0.3)
+    model = train(tiny, tmp_path / "a", **kw)
+    meta = read_meta(tmp_path / "a")
+    hist = [h for h in meta["history"] if h["stage"] == "gyro"]
+    chosen = meta["early_stop"]["gyro"]
+    assert chosen["epoch"] == 1 + int(np.argmin([h["val_ode"] for h in hist]))
+    assert chosen["epoch"] < pre.epochs  # so the stage did go back to an earlier epoch
+    # ... to its weights: those of a run that stops there
+    short = train(tiny, tmp_path / "b", **{**kw, "preset": replace(pre, epochs=chosen["epoch"])})
+    for k, v in model.bias.f_g.state_dict().items():
+        assert torch.equal(v, short.bias.f_g.state_dict()[k]), k
+    # a run interrupted after the best epoch resumes to the same end
+    train(tiny, tmp_path / "r", stop_after_epochs=chosen["epoch"] + 1, **kw)
+    resumed = train(tiny, tmp_path / "r", resume=True, **kw)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), k
+    # The tail takes no part in the steps: corrupting its ground truth changes the
+    # held-out losses only.
+    n, L = stage_shape("gyro", pre)[:2]
+    ch = make_chunks(tiny, L, n, T)
+    k_h = int(ch.k0[tail_chunks(ch, tiny, 0.3)].min())
+    q = tiny[0]
+    R_WB = q.R_WB.copy()
+    R_WB[k_h + 1:] = R_WB[k_h + 1:] @ so3.exp(np.array([0.0, 0.0, 0.05]))
+    train([replace(q, R_WB=R_WB)], tmp_path / "c", **kw)
+    bad = [h for h in read_meta(tmp_path / "c")["history"] if h["stage"] == "gyro"]
+    assert [h["ode"] for h in bad] == [h["ode"] for h in hist]
+    assert all(b["val_ode"] > h["val_ode"] for b, h in zip(bad, hist))

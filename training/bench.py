@@ -131,8 +131,7 @@ def _epoch_start(model, seqs: list, stage: str, ch, reference: bool, preset):
     epochs = trainer.stage_shape(stage, preset)[3]
     w0, c0 = time.perf_counter(), time.process_time()
     traj = (_reference_rolled_bias if reference else trainer.rolled_bias)(model, seqs)
-    b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
-                              dtype=model.cfg.torch_dtype)
+    b_start = trainer.chunk_start_bias(traj, ch, model.cfg.torch_dtype)
     b_frozen = None if reference else trainer.frozen_bias(model, stage, ch.s, ch.dt, b_start,
                                                           trainer.REROLL_KERNELS)
     maps = None if reference or stage != "noise" else trainer.stage_maps(model, ch, b_frozen)

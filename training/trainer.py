@@ -56,6 +56,13 @@ the sample after each step; the bias is rolled over all of them and the correcte
 samples become the steps' inputs in :func:`step_inputs`. Under the zero-order hold
 the extra sample is read and dropped.
 
+Early stopping (``train(val_fraction=...)``): the chunks that start in the last
+``val_fraction`` of each training sequence are held out of stages 1-2 (their Adam steps
+and their Linear fit); after every epoch the stage's loss on them is scored from the
+re-rolled bias, and the stage ends with the weights of its best epoch (``meta.early_stop``).
+The tail is where a rollout from the sequence's start has run longest, so it scores
+the drift a whole-sequence open loop accumulates. Off by default.
+
 Resume is exact: shuffles come from a generator seeded by (seed, stage, epoch),
 and the checkpoint after every epoch holds the model, the optimizer state and
 the stage/epoch counters.
@@ -64,7 +71,7 @@ the stage/epoch counters.
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +91,8 @@ STAGES = ("gyro", "accel", "noise")
 TUNED = "tuned"   # a closed fit after the gradient stages (:func:`fit_tuned`), no epochs
 NOISE_WALK = "noise_walk"  # the multi-horizon stage 3's segment-step walk fit (meta record)
 CHECKPOINT = "checkpoint.pt"
+BEST = "best"              # checkpoint: the running stage's best held-out epoch and weights
+EARLY_STOP = "early_stop"  # meta: each bias stage's chosen epoch and held-out loss
 
 
 @dataclass(frozen=True)
@@ -573,6 +582,7 @@ class _Run:
     state: dict
     seqs_u: list[torch.Tensor]
     noise: ImuNoise   # the datasheet's: the tuned fit's start and the walk floor
+    val_fraction: float = 0.0  # held-out tail of the bias stages (module doc)
 
 
 def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], preset: Preset,
@@ -580,7 +590,8 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
           progress: bool = True, stop_after_epochs: int | None = None,
           meta: dict | None = None, init: str | Path | None = None,
           ode_input: str = "linear",
-          integration: Integration = Integration.MIDPOINT) -> ImuModel:
+          integration: Integration = Integration.MIDPOINT,
+          val_fraction: float = 0.0) -> ImuModel:
     """Train ``stages`` in order on ``seqs``; model directory and checkpoint in ``run_dir``.
 
     ``stop_after_epochs`` ends the run (checkpoint written) after that many epochs in
@@ -588,8 +599,11 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     ``init``: a model directory trained on the same sequences and preset whose bias ODE
     and Linear weights start this run (e.g. to retrain only ``stages=['noise']``).
     ``ode_input``: what the bias is subtracted from (:mod:`lbdu_gtsam.models`);
-    ``integration``: the scheme of every loss (module doc), recorded in the model's config.
+    ``integration``: the scheme of every loss (module doc), recorded in the model's config;
+    ``val_fraction``: the bias stages' held-out tail for early stopping (module doc).
     """
+    if not 0.0 <= val_fraction < 0.5:
+        raise ValueError(f"val_fraction must be in [0, 0.5), got {val_fraction}")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
@@ -604,8 +618,8 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     if resume and ckpt_path.is_file():
         state, opt_state = _resume(ckpt_path, model, gt_log_var)
     r = _Run(seqs, preset, model, gt_log_var, ckpt_path, seed, progress, stop_after_epochs,
-             state, [torch.as_tensor(q.u, dtype=dtype) for q in seqs], noise)
-    meta = {"preset": asdict(preset), "seed": seed, "stages": stages,
+             state, [torch.as_tensor(q.u, dtype=dtype) for q in seqs], noise, val_fraction)
+    meta = {"preset": asdict(preset), "seed": seed, "stages": stages, "val_fraction": val_fraction,
             "sequences": [q.name for q in seqs], "b0_rule": "training.data.initial_bias",
             **({"init": str(init)} if init is not None else {}), **(meta or {})}
     for si in range(state["stage"], len(stages)):
@@ -627,7 +641,8 @@ def _resume(ckpt_path: Path, model: ImuModel, gt_log_var: torch.Tensor) -> tuple
     if "gt_log_var" in ck:  # checkpoints before the floor start it at GT_LOG_VAR0
         with torch.no_grad():
             gt_log_var.copy_(ck["gt_log_var"])
-    return ({k: ck[k] for k in ("stage", "epoch", "done", "history", TUNED, NOISE_WALK)
+    return ({k: ck[k] for k in ("stage", "epoch", "done", "history", TUNED, NOISE_WALK, BEST,
+                                 EARLY_STOP)
              if k in ck},
             ck["optim"])
 
@@ -643,42 +658,108 @@ def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
     for k, o in opts.items():
         if opt_state is not None and k in opt_state:
             o.load_state_dict(opt_state[k])
+    held = tail_chunks(ch, r.seqs, r.val_fraction if stage != "noise" else 0.0)
     if stage != "noise" and state["epoch"] == 0:
         # Before the ODE: with ode_input 'linear' it is trained on the calibrated
         # measurements. (A resumed stage has the fit in its checkpoint.)
-        fit_linear(model, stage, ch, n, segment_s=r.preset.linear_segment_s)
+        fit_linear(model, stage, without(ch, held), n, segment_s=r.preset.linear_segment_s)
     if stage == "noise" and r.preset.noise_horizons_s:
         return _train_noise_horizons(r, si, opts)
-    traj = None
+    train_idx, held_idx = np.flatnonzero(~held), np.flatnonzero(held)
+    traj, rolled = None, False
     for epoch in range(state["epoch"], epochs):
         if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:
             return False
-        if traj is None or stage != "noise":
+        if traj is None or (stage != "noise" and not rolled):
             # All halves at the stage's start (its Linear fit moved b0), then only the
             # trained one: the frozen halves' start biases, and so their rollouts over
             # the chunks, stay as they were for the whole stage.
             first = traj is None
             traj = (rolled_bias(model, r.seqs) if first
                     else rolled_bias(model, r.seqs, (TRAINED_HALF[stage],), traj))
-            b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]),
-                                      dtype=model.cfg.torch_dtype)
+            b_start = chunk_start_bias(traj, ch, model.cfg.torch_dtype)
             if first:
                 b_frozen = frozen_bias(model, stage, ch.s, ch.dt, b_start, REROLL_KERNELS)
                 maps = stage_maps(model, ch, b_frozen) if stage == "noise" else None
-        _epoch(r, si, stage, epoch, ch, opts, b_start, b_frozen, maps)
+        means = _epoch(r, si, stage, epoch, ch, opts, b_start, b_frozen, maps, train_idx)
+        rolled = False
+        if len(held_idx):  # the next epoch starts from this re-roll
+            traj = rolled_bias(model, r.seqs, (TRAINED_HALF[stage],), traj)
+            b_start, rolled = chunk_start_bias(traj, ch, model.cfg.torch_dtype), True
+            means["val_ode"] = _held_loss(r, stage, ch, held_idx, b_start, b_frozen)
+            _keep_best(r, stage, epoch, means["val_ode"])
+        _end_epoch(r, stage, epoch, opts, means)
+    if len(held_idx):
+        _restore_best(r, stage, epochs)
     return True
+
+
+def tail_chunks(ch: Chunks, seqs: list[TrainSeq], fraction: float) -> np.ndarray:
+    """(C,) True for the chunks that start in the last ``fraction`` of their sequence's
+    samples: the bias stages' held-out tail (module doc)."""
+    start = np.array([int(np.ceil((1.0 - fraction) * len(q.u))) for q in seqs])
+    return (ch.k0 >= start[ch.seq]) if fraction > 0 else np.zeros(len(ch.seq), bool)
+
+
+def without(ch: Chunks, held: np.ndarray) -> Chunks:
+    """``ch`` with the windows of the ``held`` chunks marked invalid (masked out)."""
+    W = len(ch.valid) // max(len(ch.seq), 1)
+    keep = torch.as_tensor(np.repeat(~held, W), dtype=ch.valid.dtype)
+    return replace(ch, valid=ch.valid * keep)
+
+
+def chunk_start_bias(traj: list[np.ndarray], ch: Chunks, dtype: torch.dtype) -> torch.Tensor:
+    """(C, 6) rolled bias at each chunk's first sample."""
+    return torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]), dtype=dtype)
+
+
+def _held_loss(r: _Run, stage: str, ch: Chunks, held_idx: np.ndarray, b_start: torch.Tensor,
+               b_frozen: torch.Tensor) -> float:
+    """The stage's loss on the held-out chunks (chunk-weighted, as the epoch means)."""
+    per_batch = stage_shape(stage, r.preset)[2]
+    total = 0.0
+    with torch.no_grad():
+        for idx in torch.as_tensor(held_idx).split(per_batch):
+            ls = _stage_step(r.model, stage, r.preset, ch, idx, b_start[idx], r.seqs_u,
+                             b_frozen=b_frozen[idx])
+            total += float(ls["ode"]) * len(idx)
+    return total / len(held_idx)
+
+
+def _half_net(model: ImuModel, stage: str) -> torch.nn.Module:
+    return model.bias.f_g if stage == "gyro" else model.bias.f_a
+
+
+def _keep_best(r: _Run, stage: str, epoch: int, val: float) -> None:
+    """Remember this epoch's weights of the trained half if its held-out loss is the
+    stage's lowest so far (kept in the checkpoint, so a resumed stage keeps it)."""
+    best = r.state.get(BEST)
+    if best is None or best["stage"] != stage or val < best["val"]:
+        r.state[BEST] = {"stage": stage, "epoch": epoch + 1, "val": val,
+                         "weights": {k: v.detach().clone()
+                                     for k, v in _half_net(r.model, stage).state_dict().items()}}
+
+
+def _restore_best(r: _Run, stage: str, epochs: int) -> None:
+    """End the stage with its best epoch's weights; record the choice."""
+    best = r.state.pop(BEST)
+    _half_net(r.model, stage).load_state_dict(best["weights"])
+    r.state.setdefault(EARLY_STOP, {})[stage] = {"epoch": best["epoch"], "epochs": epochs,
+                                                 "val_loss": best["val"]}
 
 
 def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
            opts: dict[str, torch.optim.Optimizer], b_start: torch.Tensor,
-           b_frozen: torch.Tensor, maps: NoiseMaps | None = None) -> None:
-    """One pass over the stage's chunks in a shuffle seeded by (seed, stage, epoch);
-    records the mean losses and writes the checkpoint."""
+           b_frozen: torch.Tensor, maps: NoiseMaps | None = None,
+           order: np.ndarray | None = None) -> dict[str, float]:
+    """One pass over the stage's chunks ``order`` (default all) in a shuffle seeded by
+    (seed, stage, epoch); returns the mean losses."""
     from lbdu_gtsam.progress import progress as progress_bar
 
     _, _, per_batch, epochs = stage_shape(stage, r.preset)
     g = torch.Generator().manual_seed(r.seed * 1_000_003 + si * 10_007 + epoch)
-    perm = torch.randperm(len(ch.seq), generator=g)
+    order = torch.arange(len(ch.seq)) if order is None else torch.as_tensor(order)
+    perm = order[torch.randperm(len(order), generator=g)]
     sums: dict[str, float] = {}
     bar = progress_bar(perm.split(per_batch), f"train {stage} epoch {epoch + 1}/{epochs}",
                        unit="batch", disable=not r.progress)
@@ -691,7 +772,7 @@ def _epoch(r: _Run, si: int, stage: str, epoch: int, ch: Chunks,
             o.step()
             sums[k] = sums.get(k, 0.0) + float(ls[k].detach()) * len(idx)
         bar.set_postfix({k: f"{float(v.detach()):.3e}" for k, v in ls.items()})
-    _end_epoch(r, stage, epoch, opts, {k: v / len(ch.seq) for k, v in sums.items()})
+    return {k: v / len(order) for k, v in sums.items()}
 
 
 def _end_epoch(r: _Run, stage: str, epoch: int, opts: dict[str, torch.optim.Optimizer],
@@ -721,9 +802,9 @@ def _save_stage(model: ImuModel, run_dir: Path, meta: dict, trained: list[str], 
     tuned = {META_KEY: state[TUNED]} if TUNED in state else {}
     if tuned:
         model.tuned_noise = TunedNoise.from_json(state[TUNED], run_dir)
-    walk = {NOISE_WALK: state[NOISE_WALK]} if NOISE_WALK in state else {}
+    kept = {k: state[k] for k in (NOISE_WALK, EARLY_STOP) if k in state}
     save_model(model, run_dir, {**meta, "trained": trained, "history": state["history"],
-                                **floor, **tuned, **walk})
+                                **floor, **tuned, **kept})
 
 
 def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
@@ -796,7 +877,7 @@ def horizon_windows(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndarray
     ch = make_chunks(seqs, n, n, dtype)
     if not len(ch.seq):
         return None
-    b_start = torch.as_tensor(np.stack([traj[j][k] for j, k in zip(ch.seq, ch.k0)]), dtype=dtype)
+    b_start = chunk_start_bias(traj, ch, dtype)
     with torch.no_grad():
         c = model.ode_measurements(ch.u) - frozen_bias(model, "noise", ch.s, ch.dt, b_start)
     w, a = step_inputs(c.double(), ch.dt.double(), model.cfg.integration)

@@ -42,6 +42,14 @@ def fraction(text: str) -> float:
     return v
 
 
+def held_fraction(text: str) -> float:
+    """A finite float in [0, 0.5): a share of the data held out (the rest is trained on)."""
+    v = _number(text, float)
+    if not 0 <= v < 0.5:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 0.5), got {text!r}")
+    return v
+
+
 def probability(text: str) -> float:
     """A finite float in (0, 1) (a test level)."""
     v = _number(text, float)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lbdu_gtsam.cli.args import add_overwrite, model_dir, nonneg_int, positive_int
+from lbdu_gtsam.cli.args import (add_overwrite, held_fraction, model_dir, nonneg_int,
+                                 positive_int)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -34,6 +35,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--integration", default=Integration.MIDPOINT.value, choices=Integration.values(),
                    help="how consecutive samples are integrated: midpoint rule (default) or "
                         "the paper's zero-order hold (eq. 11); recorded in the model directory")
+    p.add_argument("--val-fraction", type=held_fraction, default=0.0, metavar="F",
+                   help="hold out the last F of each training sequence from the bias stages "
+                        "and end each with its best epoch there (early stopping; default 0: off)")
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=positive_int, default=None,
                    help="torch CPU threads (default: 1, or OMP_NUM_THREADS if set; "
@@ -87,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
     train([prepare(s) for s in seqs], args.out, stages=stages, preset=PRESETS[args.preset],
           noise=seqs[0].noise, dataset=args.dataset, seed=args.seed, resume=args.resume,
           meta=meta, init=args.init,
-          ode_input=args.ode_input, integration=args.integration)
+          ode_input=args.ode_input, integration=args.integration,
+          val_fraction=args.val_fraction)
     print(f"model directory: {args.out}")
     return 0
