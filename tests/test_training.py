@@ -449,32 +449,33 @@ def test_early_stopping_holds_out_the_tail_and_ends_at_the_best_epoch(tiny, tmp_
 
     pre = replace(PRESETS["cpu-quick"], width=8, epochs=6, lr=5e-2, noise_epochs=1,
                   noise_batch=4, noise_hidden=4, gyro_window=80, gyro_batch=4)
+    # raw ODE input: the Linear fit, which sees every window, then moves no ODE input
     kw = dict(stages=["gyro"], preset=pre, noise=EUROC_NOISE, dataset="euroc", seed=3,
-              progress=False, val_fraction=0.3)
-    model = train(tiny, tmp_path / "a", **kw)
-    meta = read_meta(tmp_path / "a")
-    hist = [h for h in meta["history"] if h["stage"] == "gyro"]
-    chosen = meta["early_stop"]["gyro"]
-    assert chosen["epoch"] == 1 + int(np.argmin([h["val_ode"] for h in hist]))
-    assert chosen["epoch"] < pre.epochs  # so the stage did go back to an earlier epoch
-    # ... to its weights: those of a run that stops there
-    short = train(tiny, tmp_path / "b", **{**kw, "preset": replace(pre, epochs=chosen["epoch"])})
-    for k, v in model.bias.f_g.state_dict().items():
-        assert torch.equal(v, short.bias.f_g.state_dict()[k]), k
-    # a run interrupted after the best epoch resumes to the same end
-    train(tiny, tmp_path / "r", stop_after_epochs=chosen["epoch"] + 1, **kw)
-    resumed = train(tiny, tmp_path / "r", resume=True, **kw)
-    for k, v in model.state_dict().items():
-        assert torch.equal(v, resumed.state_dict()[k]), k
-    # The tail takes no part in the steps: corrupting its ground truth changes the
-    # held-out losses only.
+              progress=False, val_fraction=0.3, ode_input="raw")
+    # a tail whose ground truth disagrees with the rest (rotated after its first sample)
     n, L = stage_shape("gyro", pre)[:2]
     ch = make_chunks(tiny, L, n, T)
     k_h = int(ch.k0[tail_chunks(ch, tiny, 0.3)].min())
     q = tiny[0]
     R_WB = q.R_WB.copy()
-    R_WB[k_h + 1:] = R_WB[k_h + 1:] @ so3.exp(np.array([0.0, 0.0, 0.05]))
-    train([replace(q, R_WB=R_WB)], tmp_path / "c", **kw)
-    bad = [h for h in read_meta(tmp_path / "c")["history"] if h["stage"] == "gyro"]
-    assert [h["ode"] for h in bad] == [h["ode"] for h in hist]
-    assert all(b["val_ode"] > h["val_ode"] for b, h in zip(bad, hist))
+    R_WB[k_h + 1:] = R_WB[k_h + 1:] @ so3.exp(np.array([0.0, 0.0, -0.05]))
+    bent = [replace(q, R_WB=R_WB)]
+    train(tiny, tmp_path / "a", **kw)
+    model = train(bent, tmp_path / "b", **kw)
+    clean, hist = ([h for h in read_meta(tmp_path / d)["history"] if h["stage"] == "gyro"]
+                   for d in "ab")
+    # the tail takes no part in the steps: the same training losses, other held-out ones
+    assert [h["ode"] for h in hist] == [h["ode"] for h in clean]
+    assert all(h["val_ode"] > c["val_ode"] for h, c in zip(hist, clean))
+    chosen = read_meta(tmp_path / "b")["early_stop"]["gyro"]
+    assert chosen["epoch"] == 1 + int(np.argmin([h["val_ode"] for h in hist]))
+    assert chosen["epoch"] < pre.epochs  # so the stage did go back to an earlier epoch
+    # ... to its weights: those of a run that stops there
+    short = train(bent, tmp_path / "c", **{**kw, "preset": replace(pre, epochs=chosen["epoch"])})
+    for k, v in model.bias.f_g.state_dict().items():
+        assert torch.equal(v, short.bias.f_g.state_dict()[k]), k
+    # a run interrupted after the best epoch resumes to the same end
+    train(bent, tmp_path / "r", stop_after_epochs=chosen["epoch"] + 1, **kw)
+    resumed = train(bent, tmp_path / "r", resume=True, **kw)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), k

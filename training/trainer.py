@@ -57,11 +57,14 @@ samples become the steps' inputs in :func:`step_inputs`. Under the zero-order ho
 the extra sample is read and dropped.
 
 Early stopping (``train(val_fraction=...)``): the chunks that start in the last
-``val_fraction`` of each training sequence are held out of stages 1-2 (their Adam steps
-and their Linear fit); after every epoch the stage's loss on them is scored from the
+``val_fraction`` of each training sequence are held out of the Adam steps of stages
+1-2; after every epoch the stage's loss on them is scored from the
 re-rolled bias, and the stage ends with the weights of its best epoch (``meta.early_stop``).
 The tail is where a rollout from the sequence's start has run longest, so it scores
-the drift a whole-sequence open loop accumulates. Off by default.
+the drift a whole-sequence open loop accumulates. The Linear fit, a closed-form
+calibration fixed through the stage, still uses every window: on TUM-VI, whose
+open-loop error is mostly the gyro offset ``c_g``, leaving the tail out of it moved the
+test rooms' Linear AOE from 0.78-1.06 to 1.29-2.36 deg. Off by default.
 
 Resume is exact: shuffles come from a generator seeded by (seed, stage, epoch),
 and the checkpoint after every epoch holds the model, the optimizer state and
@@ -71,7 +74,7 @@ the stage/epoch counters.
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -662,7 +665,7 @@ def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
     if stage != "noise" and state["epoch"] == 0:
         # Before the ODE: with ode_input 'linear' it is trained on the calibrated
         # measurements. (A resumed stage has the fit in its checkpoint.)
-        fit_linear(model, stage, without(ch, held), n, segment_s=r.preset.linear_segment_s)
+        fit_linear(model, stage, ch, n, segment_s=r.preset.linear_segment_s)
     if stage == "noise" and r.preset.noise_horizons_s:
         return _train_noise_horizons(r, si, opts)
     train_idx, held_idx = np.flatnonzero(~held), np.flatnonzero(held)
@@ -699,13 +702,6 @@ def tail_chunks(ch: Chunks, seqs: list[TrainSeq], fraction: float) -> np.ndarray
     samples: the bias stages' held-out tail (module doc)."""
     start = np.array([int(np.ceil((1.0 - fraction) * len(q.u))) for q in seqs])
     return (ch.k0 >= start[ch.seq]) if fraction > 0 else np.zeros(len(ch.seq), bool)
-
-
-def without(ch: Chunks, held: np.ndarray) -> Chunks:
-    """``ch`` with the windows of the ``held`` chunks marked invalid (masked out)."""
-    W = len(ch.valid) // max(len(ch.seq), 1)
-    keep = torch.as_tensor(np.repeat(~held, W), dtype=ch.valid.dtype)
-    return replace(ch, valid=ch.valid * keep)
 
 
 def chunk_start_bias(traj: list[np.ndarray], ch: Chunks, dtype: torch.dtype) -> torch.Tensor:
