@@ -151,6 +151,16 @@ class Integration(Choice):
     ZOH = "zoh"
 
 
+class NoiseFloor(Choice):
+    """The floor of a multi-horizon net's white densities (``lbdu train --noise-floor``):
+    'datasheet' (the default), or 'tuned': the tuned constants that stage 3 fits first,
+    so the net is fitted, by the same NLL, only where it claims more than they do (what
+    ``--noise learned-floored`` does after the fact to a datasheet-floored net)."""
+
+    DATASHEET = "datasheet"
+    TUNED = "tuned"
+
+
 class WalkFit(Choice):
     """How the multi-horizon stage 3 sets the bias-walk densities the estimators get
     (``Preset.walk_fit``): 'nll' the multi-horizon NLL's own (it barely sees the walk

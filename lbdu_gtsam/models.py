@@ -25,7 +25,8 @@ causal spline slopes ``u'`` (:func:`lbdu_gtsam.spline.knot_slopes`), stacked as
   fits beside the per-sample densities: the bias-walk densities ``walk_psd()``
   (floored at ``walk_log_psd0``, the datasheet's; the estimators' bias diffusion)
   and the variance of the bias rollout's start error ``b0_var()`` (training only).
-  Its white densities are floored at the datasheet's too: without the floor the
+  Its white densities are floored (``ModelConfig.noise_log_floor``: the datasheet's
+  by default, or the tuned constants, which stage 3 then fits above): without a floor the
   fit on EuRoC's train split put the accel y density at 2e-4 of the datasheet (the
   ground truth's velocity noise explaining the short windows), and the held-out
   diagnosis found it overconfident (accel chi2/dof 1190 at 0.2 s).
@@ -86,6 +87,10 @@ class ModelConfig:
     # uncertainty net holds learned walk densities floored there (multi-horizon stage
     # 3); None (every directory saved before it): the estimators use the datasheet's.
     walk_log_psd0: list[float] | None = None
+    # log of the floor of such a net's white densities (gyro x3, accel x3); None (the
+    # default, and every directory saved before it): ``noise_log_psd0``, the datasheet's.
+    # ``lbdu train --noise-floor tuned`` sets it to the tuned constants before stage 3.
+    noise_log_floor: list[float] | None = None
 
     def __post_init__(self) -> None:
         # config.json holds the word: it becomes the Enum here (a bad one: DataError).
@@ -289,6 +294,9 @@ class UncertaintyNet(nn.Module):
             nn.init.zeros_(dec[2].bias)
         # The decoders predict the offset from the datasheet log-density.
         self.register_buffer("log_psd0", _f64(cfg.noise_log_psd0))
+        # from the config (not the weights), so directories saved before it still load
+        self.register_buffer("log_floor", _f64(cfg.noise_log_floor or cfg.noise_log_psd0),
+                             persistent=False)
         if cfg.walk_log_psd0 is not None:
             self.register_buffer("log_walk_floor", _f64(cfg.walk_log_psd0))
             self.log_walk = nn.Parameter(_f64(cfg.walk_log_psd0))
@@ -308,8 +316,8 @@ class UncertaintyNet(nn.Module):
         h = h[-1]
         out = torch.cat([_call_in(self.d_g, dt, h), _call_in(self.d_a, dt, h)], -1)
         log_psd = out.to(windows.dtype) + self.log_psd0
-        # The multi-horizon model's densities are floored at the datasheet's (module doc).
-        return torch.maximum(log_psd, self.log_psd0) if self.has_walk else log_psd
+        # The multi-horizon model's densities are floored (module doc).
+        return torch.maximum(log_psd, self.log_floor) if self.has_walk else log_psd
 
     @property
     def has_walk(self) -> bool:

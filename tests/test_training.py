@@ -479,3 +479,32 @@ def test_early_stopping_holds_out_the_tail_and_ends_at_the_best_epoch(tiny, tmp_
     resumed = train(bent, tmp_path / "r", resume=True, **kw)
     for k, v in model.state_dict().items():
         assert torch.equal(v, resumed.state_dict()[k]), k
+
+
+def test_tuned_noise_floor_fits_the_net_above_the_tuned_constants(tiny, tmp_path):
+    """``noise_floor='tuned'``: stage 3 floors the net at the tuned constants it fits
+    first, in the model's config (a reload keeps it); what the estimators bind as
+    'learned' is then never below them, and is what 'learned-floored' binds from the
+    same net under the datasheet floor."""
+    from lbdu_gtsam.imu_model import bind
+    from lbdu_gtsam.tuned_noise import read_tuned_noise
+    from lbdu_gtsam.types import EUROC_NOISE
+
+    pre = replace(PRESETS["cpu-quick"], noise_epochs=2, noise_batch=8, noise_hidden=4,
+                  noise_horizons_s=(0.2, 1.0))
+    train(tiny, tmp_path / "t", stages=["noise"], preset=pre, noise=EUROC_NOISE,
+          dataset="euroc", progress=False, noise_floor="tuned")
+    model = load_model(tmp_path / "t")
+    tuned = np.asarray(read_meta(tmp_path / "t")["tuned_noise"]["white_psd"])
+    np.testing.assert_allclose(np.exp(model.cfg.noise_log_floor), tuned, rtol=1e-12)
+    imu = tiny[0].imu
+    learned = bind(imu, model, bias="raw", noise="learned", noise_params=EUROC_NOISE).noise_psd
+    assert np.all(learned >= tuned * (1 - 1e-12)) and np.any(learned > tuned * (1 + 1e-6))
+    model.noise.log_floor.copy_(model.noise.log_psd0)   # the same net, datasheet floor
+    model.tuned_noise = read_tuned_noise(tmp_path / "t")
+    floored = bind(imu, model, bias="raw", noise="learned-floored",
+                   noise_params=EUROC_NOISE).noise_psd
+    np.testing.assert_allclose(learned, floored, rtol=1e-12)
+    with pytest.raises(ValueError, match="multi-horizon"):
+        train(tiny, tmp_path / "p", stages=["noise"], preset=PRESETS["paper"],
+              noise=EUROC_NOISE, dataset="euroc", progress=False, noise_floor="tuned")

@@ -82,7 +82,7 @@ import torch
 
 from lbdu_gtsam.imu_model import ode_measurements
 from lbdu_gtsam.model_dir import save_model
-from lbdu_gtsam.choices import Integration, RolloutScheme, WalkFit
+from lbdu_gtsam.choices import Integration, NoiseFloor, RolloutScheme, WalkFit
 from lbdu_gtsam.integration import interval_inputs, interval_psd
 from lbdu_gtsam.models import BiasHalf, ImuModel, ModelConfig, RolloutKernels
 from lbdu_gtsam.types import ImuNoise, seconds
@@ -586,6 +586,7 @@ class _Run:
     seqs_u: list[torch.Tensor]
     noise: ImuNoise   # the datasheet's: the tuned fit's start and the walk floor
     val_fraction: float = 0.0  # held-out tail of the bias stages (module doc)
+    noise_floor: NoiseFloor = NoiseFloor.DATASHEET  # of the net's white densities
 
 
 def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], preset: Preset,
@@ -594,7 +595,8 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
           meta: dict | None = None, init: str | Path | None = None,
           ode_input: str = "linear",
           integration: Integration = Integration.MIDPOINT,
-          val_fraction: float = 0.0) -> ImuModel:
+          val_fraction: float = 0.0,
+          noise_floor: NoiseFloor = NoiseFloor.DATASHEET) -> ImuModel:
     """Train ``stages`` in order on ``seqs``; model directory and checkpoint in ``run_dir``.
 
     ``stop_after_epochs`` ends the run (checkpoint written) after that many epochs in
@@ -603,10 +605,15 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     and Linear weights start this run (e.g. to retrain only ``stages=['noise']``).
     ``ode_input``: what the bias is subtracted from (:mod:`lbdu_gtsam.models`);
     ``integration``: the scheme of every loss (module doc), recorded in the model's config;
-    ``val_fraction``: the bias stages' held-out tail for early stopping (module doc).
+    ``val_fraction``: the bias stages' held-out tail for early stopping (module doc);
+    ``noise_floor``: the floor of the net's white densities (:class:`NoiseFloor`).
     """
     if not 0.0 <= val_fraction < 0.5:
         raise ValueError(f"val_fraction must be in [0, 0.5), got {val_fraction}")
+    noise_floor = NoiseFloor.parse(noise_floor, "noise_floor")
+    if noise_floor is NoiseFloor.TUNED and not preset.noise_horizons_s:
+        raise ValueError("noise_floor 'tuned' needs the multi-horizon stage 3 "
+                         "(a preset with noise_horizons_s)")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
@@ -621,8 +628,10 @@ def train(seqs: list[TrainSeq], run_dir: str | Path, *, stages: list[str], prese
     if resume and ckpt_path.is_file():
         state, opt_state = _resume(ckpt_path, model, gt_log_var)
     r = _Run(seqs, preset, model, gt_log_var, ckpt_path, seed, progress, stop_after_epochs,
-             state, [torch.as_tensor(q.u, dtype=dtype) for q in seqs], noise, val_fraction)
+             state, [torch.as_tensor(q.u, dtype=dtype) for q in seqs], noise, val_fraction,
+             noise_floor)
     meta = {"preset": asdict(preset), "seed": seed, "stages": stages, "val_fraction": val_fraction,
+            "noise_floor": str(noise_floor),
             "sequences": [q.name for q in seqs], "b0_rule": "training.data.initial_bias",
             **({"init": str(init)} if init is not None else {}), **(meta or {})}
     for si in range(state["stage"], len(stages)):
@@ -924,6 +933,13 @@ def init_from_tuned(model: ImuModel, gt_log_var: torch.Tensor, tuned: dict) -> N
         gt_log_var.copy_(torch.log(torch.as_tensor(tuned["gt_var"])))
 
 
+def floor_at(model: ImuModel, white_psd: list[float]) -> None:
+    """Floor the net's white densities at ``white_psd`` (6,), in its config and buffer."""
+    log_floor = np.log(np.asarray(white_psd, dtype=float))
+    model.cfg.noise_log_floor = log_floor.tolist()
+    model.noise.log_floor.copy_(torch.as_tensor(log_floor))
+
+
 def horizon_loss(model: ImuModel, sets: list[horizons.BlockHorizonSet],
                  batches: list[torch.Tensor], seqs_u: list[torch.Tensor],
                  gt_log_var: torch.Tensor, net_dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -994,6 +1010,8 @@ def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimize
                                       fresh=state["epoch"] == 0)
     if tuned is not None:
         state[TUNED] = tuned
+    if r.noise_floor is NoiseFloor.TUNED:  # (again on resume: the floor is in the config)
+        floor_at(model, state[TUNED]["white_psd"])
     n_steps = horizon_steps(sets, preset.noise_batch)
     for epoch in range(state["epoch"], preset.noise_epochs):
         if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:

@@ -10,7 +10,7 @@ from lbdu_gtsam.cli.args import (add_overwrite, held_fraction, model_dir, nonneg
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from lbdu_gtsam.choices import Integration, OdeInput
+    from lbdu_gtsam.choices import Integration, NoiseFloor, OdeInput
 
     p = sub.add_parser("train", help="train bias ODE, uncertainty model and Linear baseline")
     p.add_argument("--data", required=True, help="dataset root holding the split's sequence folders")
@@ -38,6 +38,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-fraction", type=held_fraction, default=0.0, metavar="F",
                    help="hold out the last F of each training sequence from the bias stages "
                         "and end each with its best epoch there (early stopping; default 0: off)")
+    p.add_argument("--noise-floor", default=NoiseFloor.DATASHEET.value, choices=NoiseFloor.values(),
+                   help="floor of the uncertainty net's white densities: the datasheet's "
+                        "(default) or the tuned constants stage 3 fits first, so the net "
+                        "is fitted only where it claims more (recorded in the model)")
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=positive_int, default=None,
                    help="torch CPU threads (default: 1, or OMP_NUM_THREADS if set; "
@@ -92,6 +96,6 @@ def run(args: argparse.Namespace) -> int:
           noise=seqs[0].noise, dataset=args.dataset, seed=args.seed, resume=args.resume,
           meta=meta, init=args.init,
           ode_input=args.ode_input, integration=args.integration,
-          val_fraction=args.val_fraction)
+          val_fraction=args.val_fraction, noise_floor=args.noise_floor)
     print(f"model directory: {args.out}")
     return 0

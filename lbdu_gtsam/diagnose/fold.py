@@ -79,5 +79,7 @@ def _retrain(folded: str | Path, out: Path, meta: dict, model_dir: str | Path) -
     seqs = [load_sequence(p) for p in find_split(data, cfg.dataset, "train")]
     train([prepare(s) for s in seqs], out, stages=stages, preset=preset, noise=seqs[0].noise,
           dataset=cfg.dataset, seed=seed, init=folded, ode_input=str(cfg.ode_input),
+          val_fraction=float(meta.get("val_fraction", 0.0)),
+          noise_floor=meta.get("noise_floor", "datasheet"),
           meta={"data": str(data), "folded": meta["folded"], **domain_meta(seqs),
                 "init": f"{model_dir} + folded calibration"})
