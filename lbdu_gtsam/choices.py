@@ -153,9 +153,9 @@ class Integration(Choice):
 
 class NoiseFloor(Choice):
     """The floor of a multi-horizon net's white densities (``lbdu train --noise-floor``):
-    'datasheet' (the default), or 'tuned': the tuned constants that stage 3 fits first,
-    so the net is fitted, by the same NLL, only where it claims more than they do (what
-    ``--noise learned-floored`` does after the fact to a datasheet-floored net)."""
+    'datasheet' (the default, a hard bound), or 'tuned': the tuned constants that stage 3
+    fits first, with the net fitted by the same NLL as the excess over them (what
+    ``--noise learned-floored`` approximates after the fact for a datasheet-floored net)."""
 
     DATASHEET = "datasheet"
     TUNED = "tuned"

@@ -25,8 +25,12 @@ causal spline slopes ``u'`` (:func:`lbdu_gtsam.spline.knot_slopes`), stacked as
   fits beside the per-sample densities: the bias-walk densities ``walk_psd()``
   (floored at ``walk_log_psd0``, the datasheet's; the estimators' bias diffusion)
   and the variance of the bias rollout's start error ``b0_var()`` (training only).
-  Its white densities are floored (``ModelConfig.noise_log_floor``: the datasheet's
-  by default, or the tuned constants, which stage 3 then fits above): without a floor the
+  Its white densities are floored: at the datasheet's by a hard bound (default), or,
+  with ``ModelConfig.noise_log_floor`` set (``lbdu train --noise-floor tuned``), at
+  the tuned constants additively, ``q = q_tuned + exp(net)``, the net the excess
+  (a hard bound there trapped the net: started at the bound, every sample the NLL
+  pulled below it lost its gradient, and TUM-VI's net ended at the floor everywhere).
+  Without a floor the
   fit on EuRoC's train split put the accel y density at 2e-4 of the datasheet (the
   ground truth's velocity noise explaining the short windows), and the held-out
   diagnosis found it overconfident (accel chi2/dof 1190 at 0.2 s).
@@ -87,9 +91,10 @@ class ModelConfig:
     # uncertainty net holds learned walk densities floored there (multi-horizon stage
     # 3); None (every directory saved before it): the estimators use the datasheet's.
     walk_log_psd0: list[float] | None = None
-    # log of the floor of such a net's white densities (gyro x3, accel x3); None (the
-    # default, and every directory saved before it): ``noise_log_psd0``, the datasheet's.
-    # ``lbdu train --noise-floor tuned`` sets it to the tuned constants before stage 3.
+    # log of the floor of such a net's white densities (gyro x3, accel x3), added to the
+    # net's (module doc); None (the default, and every directory saved before it): the
+    # hard bound ``noise_log_psd0``, the datasheet's. ``lbdu train --noise-floor tuned``
+    # sets it to the tuned constants before stage 3.
     noise_log_floor: list[float] | None = None
 
     def __post_init__(self) -> None:
@@ -297,6 +302,7 @@ class UncertaintyNet(nn.Module):
         # from the config (not the weights), so directories saved before it still load
         self.register_buffer("log_floor", _f64(cfg.noise_log_floor or cfg.noise_log_psd0),
                              persistent=False)
+        self.excess_floor = cfg.noise_log_floor is not None
         if cfg.walk_log_psd0 is not None:
             self.register_buffer("log_walk_floor", _f64(cfg.walk_log_psd0))
             self.log_walk = nn.Parameter(_f64(cfg.walk_log_psd0))
@@ -316,12 +322,22 @@ class UncertaintyNet(nn.Module):
         h = h[-1]
         out = torch.cat([_call_in(self.d_g, dt, h), _call_in(self.d_a, dt, h)], -1)
         log_psd = out.to(windows.dtype) + self.log_psd0
-        # The multi-horizon model's densities are floored (module doc).
-        return torch.maximum(log_psd, self.log_floor) if self.has_walk else log_psd
+        # The multi-horizon model's densities are floored (module doc): at the datasheet
+        # by a hard bound; at the tuned constants additively (the net is the excess).
+        if not self.has_walk:
+            return log_psd
+        if self.excess_floor:
+            return torch.logaddexp(log_psd, self.log_floor)
+        return torch.maximum(log_psd, self.log_floor)
 
     @property
     def has_walk(self) -> bool:
         return hasattr(self, "log_walk")
+
+    def floor_at(self, log_floor: torch.Tensor) -> None:
+        """Floor the white densities additively at ``exp(log_floor)`` (6,) (module doc)."""
+        self.log_floor.copy_(log_floor)
+        self.excess_floor = True
 
     def walk_psd(self) -> torch.Tensor:
         """(6,) bias-walk densities squared, (rad/s^2)^2/Hz then (m/s^3)^2/Hz, at or above

@@ -481,13 +481,14 @@ def test_early_stopping_holds_out_the_tail_and_ends_at_the_best_epoch(tiny, tmp_
         assert torch.equal(v, resumed.state_dict()[k]), k
 
 
-def test_tuned_noise_floor_fits_the_net_above_the_tuned_constants(tiny, tmp_path):
+def test_tuned_noise_floor_fits_the_net_as_the_excess_over_the_tuned_constants(tiny, tmp_path):
     """``noise_floor='tuned'``: stage 3 floors the net at the tuned constants it fits
-    first, in the model's config (a reload keeps it); what the estimators bind as
-    'learned' is then never below them, and is what 'learned-floored' binds from the
-    same net under the datasheet floor."""
+    first, in the model's config (a reload keeps it), and the net is the excess: what
+    the estimators bind as 'learned' is the tuned constants plus the same net's
+    unfloored densities, and stage 3 starts at 1 + EXCESS0 times the tuned constants."""
     from lbdu_gtsam.imu_model import bind
-    from lbdu_gtsam.tuned_noise import read_tuned_noise
+    from lbdu_gtsam.training.trainer import EXCESS0, fit_tuned, init_from_tuned, new_model
+    from lbdu_gtsam.choices import NoiseFloor
     from lbdu_gtsam.types import EUROC_NOISE
 
     pre = replace(PRESETS["cpu-quick"], noise_epochs=2, noise_batch=8, noise_hidden=4,
@@ -499,12 +500,17 @@ def test_tuned_noise_floor_fits_the_net_above_the_tuned_constants(tiny, tmp_path
     np.testing.assert_allclose(np.exp(model.cfg.noise_log_floor), tuned, rtol=1e-12)
     imu = tiny[0].imu
     learned = bind(imu, model, bias="raw", noise="learned", noise_params=EUROC_NOISE).noise_psd
-    assert np.all(learned >= tuned * (1 - 1e-12)) and np.any(learned > tuned * (1 + 1e-6))
-    model.noise.log_floor.copy_(model.noise.log_psd0)   # the same net, datasheet floor
-    model.tuned_noise = read_tuned_noise(tmp_path / "t")
-    floored = bind(imu, model, bias="raw", noise="learned-floored",
-                   noise_params=EUROC_NOISE).noise_psd
-    np.testing.assert_allclose(learned, floored, rtol=1e-12)
+    assert np.all(learned > tuned)
+    model.noise.log_floor.fill_(-np.inf)                 # the same net, no floor
+    excess = bind(imu, model, bias="raw", noise="learned", noise_params=EUROC_NOISE).noise_psd
+    np.testing.assert_allclose(learned, tuned + excess, rtol=1e-12)
+    assert np.ptp(excess / tuned, axis=0).max() > 1e-6   # it moved from its start
+    fresh = new_model(tiny, pre, EUROC_NOISE, "euroc")
+    init_from_tuned(fresh, torch.zeros(9, dtype=T), fit_tuned(fresh, tiny, EUROC_NOISE, (0.2, 1.0)),
+                    NoiseFloor.TUNED)
+    with torch.no_grad():
+        start = torch.exp(fresh.noise(torch.as_tensor(tiny[0].u))).numpy()
+    np.testing.assert_allclose(start, np.tile((1 + EXCESS0) * tuned, (len(start), 1)), rtol=1e-9)
     with pytest.raises(ValueError, match="multi-horizon"):
         train(tiny, tmp_path / "p", stages=["noise"], preset=PRESETS["paper"],
               noise=EUROC_NOISE, dataset="euroc", progress=False, noise_floor="tuned")

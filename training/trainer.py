@@ -918,13 +918,24 @@ def block_horizon_sets(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndar
     return sets
 
 
-def init_from_tuned(model: ImuModel, gt_log_var: torch.Tensor, tuned: dict) -> None:
+# With the tuned floor the net is the excess over the tuned constants: it starts at
+# this fraction of them (Adam's steps do not depend on its gradient's scale).
+EXCESS0 = 0.1
+
+
+def init_from_tuned(model: ImuModel, gt_log_var: torch.Tensor, tuned: dict,
+                    noise_floor: NoiseFloor = NoiseFloor.DATASHEET) -> None:
     """Start the multi-horizon stage 3 at the tuned constants (:func:`fit_tuned`): the
-    net's decoders output the tuned white densities at every sample, the walk, start-bias
-    error and GT floor are the tuned ones; the net then learns what varies."""
+    net's decoders output the tuned white densities at every sample (with the tuned
+    floor: :data:`EXCESS0` of them, over the floor), the walk, start-bias error and GT
+    floor are the tuned ones; the net then learns what varies."""
     net = model.noise
+    scale = EXCESS0 if noise_floor is NoiseFloor.TUNED else 1.0
+    if noise_floor is NoiseFloor.TUNED:
+        floor_at(model, tuned["white_psd"])
     with torch.no_grad():
-        off = torch.log(torch.as_tensor(tuned["white_psd"], dtype=net.log_psd0.dtype)) - net.log_psd0
+        off = (torch.log(scale * torch.as_tensor(tuned["white_psd"], dtype=net.log_psd0.dtype))
+               - net.log_psd0)
         for dec, half in ((net.d_g, slice(0, 3)), (net.d_a, slice(3, 6))):
             dec[2].weight.zero_()
             dec[2].bias.copy_(off[half])
@@ -934,10 +945,11 @@ def init_from_tuned(model: ImuModel, gt_log_var: torch.Tensor, tuned: dict) -> N
 
 
 def floor_at(model: ImuModel, white_psd: list[float]) -> None:
-    """Floor the net's white densities at ``white_psd`` (6,), in its config and buffer."""
+    """Floor the net's white densities additively at ``white_psd`` (6,), in its config
+    (so a saved model keeps the floor) and its net."""
     log_floor = np.log(np.asarray(white_psd, dtype=float))
     model.cfg.noise_log_floor = log_floor.tolist()
-    model.noise.log_floor.copy_(torch.as_tensor(log_floor))
+    model.noise.floor_at(torch.as_tensor(log_floor))
 
 
 def horizon_loss(model: ImuModel, sets: list[horizons.BlockHorizonSet],
@@ -958,7 +970,8 @@ def horizon_loss(model: ImuModel, sets: list[horizons.BlockHorizonSet],
 
 
 def horizon_stage_start(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise, preset: Preset,
-                        gt_log_var: torch.Tensor, fresh: bool
+                        gt_log_var: torch.Tensor, fresh: bool,
+                        noise_floor: NoiseFloor = NoiseFloor.DATASHEET
                         ) -> tuple[list[horizons.BlockHorizonSet], dict | None]:
     """What the multi-horizon stage 3 computes once: its windows, and when ``fresh`` (not
     resumed) the tuned constants (:func:`fit_tuned`) the net and the GT floor start at."""
@@ -969,7 +982,7 @@ def horizon_stage_start(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise, 
         return sets, None
     tuned = fit_tuned(model, seqs, noise, preset.noise_horizons_s, preset.walk_fit,
                       [st.constant() for st in sets])
-    init_from_tuned(model, gt_log_var, tuned)
+    init_from_tuned(model, gt_log_var, tuned, noise_floor)
     return sets, tuned
 
 
@@ -1007,10 +1020,10 @@ def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimize
 
     model, state, preset = r.model, r.state, r.preset
     sets, tuned = horizon_stage_start(model, r.seqs, r.noise, preset, r.gt_log_var,
-                                      fresh=state["epoch"] == 0)
+                                      fresh=state["epoch"] == 0, noise_floor=r.noise_floor)
     if tuned is not None:
         state[TUNED] = tuned
-    if r.noise_floor is NoiseFloor.TUNED:  # (again on resume: the floor is in the config)
+    if r.noise_floor is NoiseFloor.TUNED:  # on resume: the floor is the config's, not the weights'
         floor_at(model, state[TUNED]["white_psd"])
     n_steps = horizon_steps(sets, preset.noise_batch)
     for epoch in range(state["epoch"], preset.noise_epochs):
