@@ -331,10 +331,9 @@ def _optimizers(model: ImuModel, stage: str, preset: Preset,
     """Adam on the parameters ``stage`` owns (stage 3: and the GT floor, if given)."""
     for p in model.parameters():
         p.requires_grad_(False)
-    name, params = {"gyro": ("ode", list(model.bias.f_g.parameters())),
-                    "accel": ("ode", list(model.bias.f_a.parameters())),
-                    "noise": ("noise", [*model.noise.parameters(),
-                                        *([gt_log_var] if gt_log_var is not None else [])])}[stage]
+    name, params = (("noise", [*model.noise.parameters(),
+                               *([gt_log_var] if gt_log_var is not None else [])])
+                    if stage == "noise" else ("ode", list(_half_net(model, stage).parameters())))
     for p in params:
         p.requires_grad_(True)
     return {name: torch.optim.Adam(params, lr=preset.noise_lr if stage == "noise" else preset.lr)}
@@ -732,6 +731,7 @@ def _held_loss(r: _Run, stage: str, ch: Chunks, held_idx: np.ndarray, b_start: t
 
 
 def _half_net(model: ImuModel, stage: str) -> torch.nn.Module:
+    """The bias ODE's half that bias stage ``stage`` trains."""
     return model.bias.f_g if stage == "gyro" else model.bias.f_a
 
 
