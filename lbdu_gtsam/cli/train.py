@@ -40,8 +40,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                         "and end each with its best epoch there (early stopping; default 0: off)")
     p.add_argument("--noise-floor", default=NoiseFloor.DATASHEET.value, choices=NoiseFloor.values(),
                    help="floor of the uncertainty net's white densities: the datasheet's "
-                        "(default) or the tuned constants stage 3 fits first, so the net "
-                        "is fitted only where it claims more (recorded in the model)")
+                        "(default, a hard bound) or the tuned constants stage 3 fits first, "
+                        "the net then fitted as the excess over them (recorded in the model)")
     p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--threads", type=positive_int, default=None,
                    help="torch CPU threads (default: 1, or OMP_NUM_THREADS if set; "
