@@ -505,6 +505,14 @@ def test_tuned_noise_floor_fits_the_net_as_the_excess_over_the_tuned_constants(t
     excess = bind(imu, model, bias="raw", noise="learned", noise_params=EUROC_NOISE).noise_psd
     np.testing.assert_allclose(learned, tuned + excess, rtol=1e-12)
     assert np.ptp(excess / tuned, axis=0).max() > 1e-6   # it moved from its start
+    # interrupted inside stage 3, resumed: the same model, floor included
+    kw = dict(stages=["noise"], preset=pre, noise=EUROC_NOISE, dataset="euroc",
+              progress=False, noise_floor="tuned")
+    train(tiny, tmp_path / "r", stop_after_epochs=1, **kw)
+    resumed = train(tiny, tmp_path / "r", resume=True, **kw)
+    assert resumed.cfg.noise_log_floor == load_model(tmp_path / "t").cfg.noise_log_floor
+    for k, v in load_model(tmp_path / "t").state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), k
     fresh = new_model(tiny, pre, EUROC_NOISE, "euroc")
     init_from_tuned(fresh, torch.zeros(9, dtype=T), fit_tuned(fresh, tiny, EUROC_NOISE, (0.2, 1.0)),
                     NoiseFloor.TUNED)

@@ -96,6 +96,7 @@ NOISE_WALK = "noise_walk"  # the multi-horizon stage 3's segment-step walk fit (
 CHECKPOINT = "checkpoint.pt"
 BEST = "best"              # checkpoint: the running stage's best held-out epoch and weights
 EARLY_STOP = "early_stop"  # meta: each bias stage's chosen epoch and held-out loss
+NOISE_FLOOR = "noise_floor_psd"  # checkpoint: the tuned floor of the net (NoiseFloor.TUNED)
 
 
 @dataclass(frozen=True)
@@ -652,8 +653,10 @@ def _resume(ckpt_path: Path, model: ImuModel, gt_log_var: torch.Tensor) -> tuple
     if "gt_log_var" in ck:  # checkpoints before the floor start it at GT_LOG_VAR0
         with torch.no_grad():
             gt_log_var.copy_(ck["gt_log_var"])
+    if NOISE_FLOOR in ck:  # the floor lives in the config, not the weights
+        floor_at(model, ck[NOISE_FLOOR])
     return ({k: ck[k] for k in ("stage", "epoch", "done", "history", TUNED, NOISE_WALK, BEST,
-                                 EARLY_STOP)
+                                 EARLY_STOP, NOISE_FLOOR)
              if k in ck},
             ck["optim"])
 
@@ -1023,8 +1026,8 @@ def _train_noise_horizons(r: _Run, si: int, opts: dict[str, torch.optim.Optimize
                                       fresh=state["epoch"] == 0, noise_floor=r.noise_floor)
     if tuned is not None:
         state[TUNED] = tuned
-    if r.noise_floor is NoiseFloor.TUNED:  # on resume: the floor is the config's, not the weights'
-        floor_at(model, state[TUNED]["white_psd"])
+        if r.noise_floor is NoiseFloor.TUNED:  # set by init_from_tuned; kept for a resume
+            state[NOISE_FLOOR] = tuned["white_psd"]
     n_steps = horizon_steps(sets, preset.noise_batch)
     for epoch in range(state["epoch"], preset.noise_epochs):
         if r.stop_after_epochs is not None and state["done"] >= r.stop_after_epochs:

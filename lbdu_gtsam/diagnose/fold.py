@@ -60,6 +60,7 @@ def write_model(model_dir: str | Path, out: str | Path, fix: FixedCalibration,
 
 def _retrain(folded: str | Path, out: Path, meta: dict, model_dir: str | Path) -> None:
     """M's stages again from ``folded`` (weights and calibration), into ``out``."""
+    from lbdu_gtsam.choices import NoiseFloor
     from lbdu_gtsam.cli.train import find_split
     from lbdu_gtsam.io.asl import load_sequence
     from lbdu_gtsam.model_dir import domain_meta, load_model
@@ -80,6 +81,6 @@ def _retrain(folded: str | Path, out: Path, meta: dict, model_dir: str | Path) -
     train([prepare(s) for s in seqs], out, stages=stages, preset=preset, noise=seqs[0].noise,
           dataset=cfg.dataset, seed=seed, init=folded, ode_input=str(cfg.ode_input),
           val_fraction=float(meta.get("val_fraction", 0.0)),
-          noise_floor=meta.get("noise_floor", "datasheet"),
+          noise_floor=meta.get("noise_floor", NoiseFloor.DATASHEET),
           meta={"data": str(data), "folded": meta["folded"], **domain_meta(seqs),
                 "init": f"{model_dir} + folded calibration"})
