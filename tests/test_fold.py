@@ -262,3 +262,29 @@ def test_failed_retrain_writes_no_model(tmp_path):
         write_model(m, tmp_path / "m2", folded(("gyro_scale", [0.01, 0.0, 0.0])), retrain=True)
     assert not (tmp_path / "m2").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]   # no temporary left either
+
+
+def test_training_from_a_model_with_a_folded_gravity(euroc_root, tmp_path):
+    """A folded ``gravity_magnitude`` is retrained with, not refused: the accel stage's
+    Linear fit integrates with the model's gravity (closed form in
+    ``tests/test_folded_gravity.py``), so it differs from the fit under 9.81."""
+    from dataclasses import replace
+
+    from lbdu_gtsam.io.asl import load_sequence
+    from lbdu_gtsam.training.data import prepare
+    from lbdu_gtsam.training.trainer import PRESETS, new_model, train
+
+    seq = load_sequence(euroc_root / "V1_02_medium")
+    k0 = int(np.searchsorted(seq.imu.t_ns, seq.gt.t_ns[0]))
+    tiny = [prepare(replace(seq, imu=seq.imu.slice(0, k0 + 800)))]
+    pre = replace(PRESETS["cpu-quick"], width=8, window=16, batch=4, chunk_windows=5)
+    m = save_model(new_model(tiny, pre, EUROC_NOISE, "euroc", ode_input="linear"), tmp_path / "m")
+    m2_model = load_model(m)
+    m2_model.calibration = folded(("gravity_magnitude", [0.05]))
+    m2 = save_model(m2_model, tmp_path / "m2")
+    kw = dict(stages=["accel"], preset=pre, noise=EUROC_NOISE, dataset="euroc", progress=False,
+              stop_after_epochs=0)
+    plain = train(tiny, tmp_path / "a", init=m, **kw)
+    refit = train(tiny, tmp_path / "b", init=m2, **kw)
+    assert refit.calibration.gravity_mps2 == pytest.approx(GRAVITY_MPS2 + 0.05)
+    assert np.abs(refit.linear.c_a.detach().numpy() - plain.linear.c_a.detach().numpy()).max() > 1e-3

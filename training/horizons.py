@@ -42,6 +42,7 @@ from lbdu_gtsam.choices import Integration
 from lbdu_gtsam.integration import step_psd
 from lbdu_gtsam.preintegration import preintegrate
 from lbdu_gtsam.training.losses import window_residuals
+from lbdu_gtsam.types import GRAVITY_MPS2
 
 HORIZONS_S = (0.2, 0.5, 1.0, 2.0, 5.0)
 WHITE, WALK, B0, GT = slice(0, 6), slice(6, 12), slice(12, 18), slice(18, 27)
@@ -172,21 +173,24 @@ def block_basis(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, block: torch
 def horizon_set(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Tensor,
                 v: torch.Tensor, p: torch.Tensor, valid: torch.Tensor,
                 horizon_s: float, seq: np.ndarray | None = None,
-                t0_s: np.ndarray | None = None) -> HorizonSet:
+                t0_s: np.ndarray | None = None, gravity_mps2: float = GRAVITY_MPS2
+                ) -> HorizonSet:
     """One horizon's windows: corrected inputs ``w``, ``a`` (M, N, 3), ``dt`` (M, N), GT
     ``R`` (M, N+1, 3, 3), ``v``, ``p`` (M, N+1, 3) from each window's start; ``seq``,
-    ``t0_s`` where they come from."""
+    ``t0_s`` where they come from; ``gravity_mps2`` the model's."""
     J = torch.zeros(w.shape[0], 9, 6, dtype=w.dtype)
     with torch.no_grad():
         basis = covariance_basis(w, a, dt, lambda k, U, h: J.add_(U))
-        return HorizonSet(horizon_s, end_residuals(w, a, dt, R, v, p), basis, valid.to(w.dtype),
+        return HorizonSet(horizon_s, end_residuals(w, a, dt, R, v, p, gravity_mps2), basis, valid.to(w.dtype),
                           J, seq, t0_s)
 
 
 def end_residuals(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Tensor,
-                  v: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+                  v: torch.Tensor, p: torch.Tensor, gravity_mps2: float = GRAVITY_MPS2
+                  ) -> torch.Tensor:
     """(M, 9) [phi, v, p] residuals at the end of each window (inputs as :func:`horizon_set`)."""
-    e_R, e_v, e_p, _ = window_residuals(w, a, dt, R, v, p, w.shape[1])
+    e_R, e_v, e_p, _ = window_residuals(w, a, dt, R, v, p, w.shape[1],
+                                        gravity_mps2=gravity_mps2)
     return torch.cat([e_R[:, -1], e_v[:, -1], e_p[:, -1]], -1)
 
 

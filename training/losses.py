@@ -26,6 +26,7 @@ import torch
 
 from lbdu_gtsam import torch_so3
 from lbdu_gtsam.preintegration import predict, preintegrate
+from lbdu_gtsam.types import GRAVITY_MPS2
 
 
 def _windows(x: torch.Tensor, n: int, states: bool) -> torch.Tensor:
@@ -45,7 +46,8 @@ def gt_cov(gt_log_var: torch.Tensor) -> torch.Tensor:
 def window_residuals(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Tensor,
                      v: torch.Tensor, p: torch.Tensor, n: int,
                      noise_psd: torch.Tensor | None = None,
-                     gt_log_var: torch.Tensor | None = None, scan: bool = True):
+                     gt_log_var: torch.Tensor | None = None, scan: bool = True,
+                     gravity_mps2: float = GRAVITY_MPS2):
     """Residuals at samples 1..n of every window.
 
     ``w``, ``a`` (B, L, 3) corrected inputs, ``dt`` (B, L), GT ``R`` (B, L+1, 3, 3),
@@ -55,6 +57,7 @@ def window_residuals(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torc
     (B, L, 6), or (S, B, L, 6) for S covariances (S, M, n, 9), or None; with
     ``gt_log_var`` (9,) plus the GT floor at the start and at each sample (module doc).
     ``scan``: :func:`~lbdu_gtsam.preintegration.preintegrate`'s evaluation.
+    ``gravity_mps2``: the model's gravity magnitude (a folded ``gravity_magnitude``).
     """
     Rw, vw, pw = _windows(R, n, True), _windows(v, n, True), _windows(p, n, True)
     psd = None
@@ -65,7 +68,7 @@ def window_residuals(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torc
     S_gt = gt_cov(gt_log_var) if gt_log_var is not None and psd is not None else None
     pre = preintegrate(_windows(w, n, False), _windows(a, n, False), _windows(dt, n, False), psd,
                        S_gt, scan)
-    Rh, vh, ph = predict(Rw[:, 0], vw[:, 0], pw[:, 0], pre)
+    Rh, vh, ph = predict(Rw[:, 0], vw[:, 0], pw[:, 0], pre, gravity_mps2)
     RiT = Rw[:, :1].transpose(-1, -2)
     e_R = torch_so3.log(Rw[:, 1:].transpose(-1, -2) @ Rh[:, 1:])
     e_v = (RiT @ (vh[:, 1:] - vw[:, 1:])[..., None])[..., 0]

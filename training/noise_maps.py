@@ -32,6 +32,7 @@ from lbdu_gtsam.integration import interval_inputs, interval_psd
 from lbdu_gtsam.models import UncertaintyNet
 from lbdu_gtsam.preintegration import _error_transition, preintegrate
 from lbdu_gtsam.training import losses
+from lbdu_gtsam.types import GRAVITY_MPS2
 
 N_FLOOR = 9   # GT floor variances [phi, v, p]
 
@@ -64,7 +65,7 @@ def map_bytes(C: int, L: int, n_blocks: int) -> int:
 def build_maps(net: UncertaintyNet, k0: np.ndarray, corrected: torch.Tensor, dt: torch.Tensor,
                R: torch.Tensor, v: torch.Tensor, p: torch.Tensor,
                scheme: Integration = Integration.MIDPOINT, dtype: torch.dtype = torch.float32,
-               group: int = 64) -> NoiseMaps:
+               group: int = 64, gravity_mps2: float = GRAVITY_MPS2) -> NoiseMaps:
     """:class:`NoiseMaps` of chunks (one window each) starting at samples ``k0`` (C,) with
     bias-corrected measurements ``corrected`` (C, L+1, 6) integrated by ``scheme`` over
     ``dt`` (C, L), GT ``R``, ``v``, ``p`` (C, L+1, ...); ``G`` stored in ``dtype``
@@ -80,7 +81,8 @@ def build_maps(net: UncertaintyNet, k0: np.ndarray, corrected: torch.Tensor, dt:
         for c in torch.arange(C).split(group):
             h = dt[c]
             w, a = interval_inputs(corrected[c, :, :3], corrected[c, :, 3:], h, scheme)
-            e_R, e_v, e_p, _ = losses.window_residuals(w, a, h, R[c], v[c], p[c], L)
+            e_R, e_v, e_p, _ = losses.window_residuals(w, a, h, R[c], v[c], p[c], L,
+                                                        gravity_mps2=gravity_mps2)
             es.append(torch.cat([e_R, e_v, e_p], -1))
             Gs.append(_variance_maps(w, a, h, onehot[c]).to(dtype))
     return NoiseMaps(torch.cat(es), torch.cat(Gs), anchors)

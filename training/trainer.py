@@ -373,7 +373,8 @@ def _stage_step(model: ImuModel, stage: str, preset: Preset, ch: Chunks, idx: to
                   else [b_frozen[..., :3], trained], -1)
     w, a = step_inputs(m - b, dt, model.cfg.integration)
     e_R, e_v, e_p, _ = losses.window_residuals(w, a, dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
-                                               scan=kernels.scan)
+                                               scan=kernels.scan,
+                                               gravity_mps2=model.calibration.gravity_mps2)
     per_window = (losses.rotation_loss(e_R) if stage == "gyro"
                   else losses.velocity_position_loss(e_v, e_p))
     lam = preset.lambda_g if stage == "gyro" else preset.lambda_a
@@ -415,7 +416,7 @@ def _noise_loss(model: ImuModel, ch: Chunks, idx: torch.Tensor, corrected: torch
     psd = interval_psd(torch.exp(log_psd), scheme)
     e_R, e_v, e_p, var = losses.window_residuals(w, a, dt, ch.R[idx], ch.v[idx], ch.p[idx], n,
                                                  losses.decoupled_psd(psd), gt_log_var,
-                                                 kernels.scan)
+                                                 kernels.scan, model.calibration.gravity_mps2)
     return losses.masked_mean(losses.decoupled_nll_loss(e_R, e_v, e_p, var), valid)
 
 
@@ -430,7 +431,8 @@ def stage_maps(model: ImuModel, ch: Chunks, b_frozen: torch.Tensor,
     with torch.no_grad():
         corrected = model.ode_measurements(ch.u) - b_frozen
     return noise_maps.build_maps(model.noise, ch.k0, corrected, ch.dt, ch.R, ch.v, ch.p,
-                                 model.cfg.integration)
+                                 model.cfg.integration,
+                                 gravity_mps2=model.calibration.gravity_mps2)
 
 
 def noise_log_psd(model: ImuModel, seqs_u: list[torch.Tensor], seq: np.ndarray, k: torch.Tensor,
@@ -511,7 +513,8 @@ def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
         w, a = (fit, a) if stage == "gyro" else (w, fit)
         w, a = step_inputs(torch.cat([w, a], -1), ch.dt[idx], model.cfg.integration)
         e_R, e_v, e_p, _ = losses.window_residuals(w, a, ch.dt[idx], ch.R[idx], ch.v[idx],
-                                                   ch.p[idx], n)
+                                                   ch.p[idx], n,
+                                                   gravity_mps2=model.calibration.gravity_mps2)
         e = e_R if stage == "gyro" else torch.cat([e_v, e_p], -1)
         return (e * valid[idx].reshape(-1)[:, None, None]).reshape(-1)
 
@@ -833,7 +836,8 @@ def fit_tuned(model: ImuModel, seqs: list[TrainSeq], noise: ImuNoise,
     the GT velocity floor took the accel y density to 2e-4 of the datasheet's
     (:mod:`lbdu_gtsam.models`)."""
     if sets is None:
-        sets = [horizons.horizon_set(w, a, dt, R, v, p, ch.valid, h, ch.seq, ch.win_t0_s)
+        sets = [horizons.horizon_set(w, a, dt, R, v, p, ch.valid, h, ch.seq, ch.win_t0_s,
+                                     model.calibration.gravity_mps2)
                 for h, ch, w, a, dt, R, v, p in _horizons_f64(model, seqs,
                                                               rolled_bias(model, seqs), horizons_s)]
     theta0 = np.r_[noise.white_psd(), noise.walk_psd(), B0_SIGMA0 ** 2, np.exp(GT_LOG_VAR0)]
@@ -915,7 +919,7 @@ def block_horizon_sets(model: ImuModel, seqs: list[TrainSeq], traj: list[np.ndar
         with torch.no_grad():
             basis, white, J = horizons.block_basis(w, a, dt, block, anchors.shape[1],
                                                    model.cfg.integration)
-            e = horizons.end_residuals(w, a, dt, R, v, p)
+            e = horizons.end_residuals(w, a, dt, R, v, p, model.calibration.gravity_mps2)
         sets.append(horizons.BlockHorizonSet(h, e, white.float(), basis, J, ch.valid.double(),
                                              ch.seq, anchors, ch.win_t0_s))
     return sets
@@ -1085,18 +1089,13 @@ def _load_bias_stages(model: ImuModel, init: Path) -> None:
 
 def _fold_calibration(model: ImuModel, seqs: list[TrainSeq], init: Path) -> list[TrainSeq]:
     """``init``'s fixed calibration (folded effects) carried into ``model`` and removed
-    from the training samples, so the stages continue on the corrected measurements.
-    (The normalization stays ``init``'s: :func:`_load_bias_stages` checks it on the raw data.)"""
-    from lbdu_gtsam.errors import DataError
+    from the training samples, so the stages continue on the corrected measurements; a
+    folded ``gravity_magnitude`` is the gravity every loss then integrates with
+    (``model.calibration.gravity_mps2``). (The normalization stays ``init``'s: :func:`_load_bias_stages` checks it on the raw data.)"""
     from lbdu_gtsam.model_dir import load_model
     from lbdu_gtsam.training.data import recalibrated
-    from lbdu_gtsam.types import GRAVITY_MPS2
 
     model.calibration = calib = load_model(init).calibration
-    if calib.gravity_mps2 != GRAVITY_MPS2:
-        raise DataError(init, "training integrates with 9.81 m/s^2; a folded "
-                        "gravity_magnitude cannot be retrained (fold it without retraining)",
-                        field="meta.calibration")
     return [recalibrated(q, calib) for q in seqs] if calib.effects else seqs
 
 
