@@ -522,3 +522,28 @@ def test_tuned_noise_floor_fits_the_net_as_the_excess_over_the_tuned_constants(t
     with pytest.raises(ValueError, match="multi-horizon"):
         train(tiny, tmp_path / "p", stages=["noise"], preset=PRESETS["paper"],
               noise=EUROC_NOISE, dataset="euroc", progress=False, noise_floor="tuned")
+
+
+def test_the_linear_accel_fit_attenuates_on_short_windows():
+    """The IMU reads the true specific force plus white noise (1 m/s^2 per sample, like a
+    MAV's vibration); the body does not turn. Least squares with the measured force as
+    the regressor shrinks ``A_a`` (errors in variables: the noise is a larger part of
+    the regressor's variation the shorter the window): by 14-23 % on 80 ms windows here,
+    which is why the accel fit uses ``Preset.linear_accel_window`` (1 s), where the
+    shrinkage is a fifth of that or less."""
+    n, dt, r = 12001, 0.005, np.random.default_rng(4)
+    tk = np.arange(n) * dt
+    f = np.c_[np.sin(1.9 * tk), np.cos(2.3 * tk + 1), 0.8 * np.sin(1.3 * tk + 2)] + [0, 0, 9.81]
+    R, v, p = predict(torch.eye(3, dtype=T), torch.zeros(3, dtype=T), torch.zeros(3, dtype=T),
+                      preintegrate(torch.zeros(n - 1, 3, dtype=T), torch.as_tensor(f[:-1]),
+                                   torch.full((n - 1,), dt, dtype=T)))
+    q = TrainSeq("vibrating", (np.arange(n) * 5_000_000).astype(np.int64),
+                 np.c_[np.zeros((n, 3)), f + r.normal(size=f.shape)], np.zeros((n, 12)),
+                 np.full(n - 1, dt), R.numpy(), v.numpy(), p.numpy(), "sim", True)
+    shrink = {}
+    for m in (16, PRESETS["cpu-quick"].linear_accel_window):
+        model = ImuModel(ModelConfig(integration="zoh"))
+        fit_linear(model, "accel", make_chunks([q], m, m, T), m, segment_s=float("inf"))
+        shrink[m] = 1.0 - np.diag(model.linear.A_a.detach().numpy())
+    assert np.all(shrink[16] > 0.08)
+    assert np.all((0 < shrink[200]) & (shrink[200] < 0.2 * shrink[16]))

@@ -121,6 +121,12 @@ class Preset:
     # Bias nuisance segment of :func:`fit_linear` (s): the diagnosis's (its Options.segment_s),
     # so what it takes as bias the fit takes as bias too; 4 of cpu-quick's 5 s gyro windows.
     linear_segment_s: float = 20.0
+    # Windows (samples) of the Linear accel fit. The stage-2 windows (80 ms) attenuate A_a:
+    # the regressor is the measured specific force, whose vibration and noise, averaged over
+    # 16 samples, are a large part of its variation there (errors in variables; the ground
+    # truth's own smoothing adds to it). On EuRoC's train split diag(A_a) was 0.96 / 0.93 /
+    # 0.92 at 80 ms, 0.98 / 0.99 / 0.98 at 0.5 s, 0.98 / 0.995 / 0.993 at 1 s.
+    linear_accel_window: int = 200
     noise_stride: int = 1  # ModelConfig.noise_stride: samples between uncertainty-net runs
     # Stage 3's objective: () the paper's, the NLL along noise_window-sample windows;
     # window lengths (s): the multi-horizon NLL (training.horizons) at those lengths,
@@ -488,8 +494,9 @@ def fit_linear(model: ImuModel, stage: str, ch: Chunks, n: int, iters: int = 3,
     applies unchanged: where it gives no bias (accel, TUM-VI gyro) ``c`` carries the
     mean offset, as before; where it is the mean calibrated gyro at rest (EuRoC) ``c``
     cancels at the start. The accel stage integrates the gyro with the constant
-    ``c_g``: over its windows (80 ms) a gyro bias error of 1e-3 rad/s tilts gravity by
-    4e-5 rad on average, 4e-4 m/s^2, below the accel offsets it fits.
+    ``c_g``: over its windows (1 s, ``Preset.linear_accel_window``) a gyro bias error of
+    1e-3 rad/s tilts gravity by 5e-4 rad on average, 5e-3 m/s^2, a twentieth of the
+    accel offsets it fits.
 
     The accel residuals are linear in ``A_a`` and the offsets, so one step is exact there.
     """
@@ -664,6 +671,15 @@ def _resume(ckpt_path: Path, model: ImuModel, gt_log_var: torch.Tensor) -> tuple
             ck["optim"])
 
 
+def _linear_windows(r: _Run, stage: str, ch: Chunks, n: int) -> tuple[Chunks, int]:
+    """The chunks and window length the Linear fit of ``stage`` runs on: the gyro stage's
+    own, one window of ``preset.linear_accel_window`` samples per chunk for the accel."""
+    if stage == "gyro":
+        return ch, n
+    m = r.preset.linear_accel_window
+    return make_chunks(r.seqs, m, m, r.model.cfg.torch_dtype), m
+
+
 def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
     """The remaining epochs of stage ``si``; False if stopped by ``stop_after_epochs``."""
     if stage not in STAGES:
@@ -679,7 +695,8 @@ def _train_stage(r: _Run, si: int, stage: str, opt_state: dict | None) -> bool:
     if stage != "noise" and state["epoch"] == 0:
         # Before the ODE: with ode_input 'linear' it is trained on the calibrated
         # measurements. (A resumed stage has the fit in its checkpoint.)
-        fit_linear(model, stage, ch, n, segment_s=r.preset.linear_segment_s)
+        fit_linear(model, stage, *_linear_windows(r, stage, ch, n),
+                   segment_s=r.preset.linear_segment_s)
     if stage == "noise" and r.preset.noise_horizons_s:
         return _train_noise_horizons(r, si, opts)
     train_idx, held_idx = np.flatnonzero(~held), np.flatnonzero(held)
