@@ -255,21 +255,24 @@ def test_no_features_runs_imu_only():
     assert np.all(np.diff(res.cov_diag[:, 6]) > 0)      # position variance only grows
 
 
-def test_innovations_are_chi2_distributed_on_consistent_data():
+@pytest.mark.parametrize("window,tests", [(10, 1000), (30, 500)])
+def test_innovations_are_chi2_distributed_on_consistent_data(window, tests):
     """Data matching the filter's model exactly (``msckf_synth``): the pooled
     statistic ``sum chi2 / sum dof`` of all tested features (gate off: all
     accepted) lies in the 99.9 % band of chi^2(sum dof) / sum dof; with the gate on,
-    the rejected fraction lies in the 99.9 % binomial band around 5 %."""
+    the rejected fraction lies in the 99.9 % binomial band around 5 %. With the
+    paper's 10 clones and the default 30 (a longer window tests each track later and
+    less often: fewer, longer tests)."""
     s = msckf_synth.make(10.0, seed=2)
-    inn = _run(s, chi2_gate=False).innovations
-    assert inn.accepted.all() and len(inn.chi2) > 1000
+    inn = _run(s, chi2_gate=False, window=window).innovations
+    assert inn.accepted.all() and len(inn.chi2) > tests
     assert np.all(np.isin(inn.t_ns, s.tracks.frame_t_ns))
     assert np.all(np.isin(inn.track_id, s.tracks.obs_track))
     D = int(inn.dof.sum())
     lo, hi = chi2.ppf([0.0005, 0.9995], D) / D
     assert lo < inn.chi2.sum() / D < hi, (inn.chi2.sum() / D, lo, hi)
 
-    gated = _run(s).innovations
+    gated = _run(s, window=window).innovations
     n = len(gated.chi2)
     lo, hi = binom.ppf([0.0005, 0.9995], n, 0.05)
     assert lo <= np.sum(~gated.accepted) <= hi
