@@ -31,7 +31,7 @@ and the same ``options`` as a run's::
     grid: {repeats: 3, estimators: [msckf, smoother], sequences: null, duration_s: null}
     protocols: {outage_start_s: 50.0}
     executor: {kind: local, workers: null, ray_address: null}
-    options: {msckf: {window: 30}}
+    options: {msckf: {window: 10}}
 """
 
 from __future__ import annotations

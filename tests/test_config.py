@@ -57,7 +57,7 @@ def test_print_config_then_config_is_the_identical_run(sim_dir, tmp_path, capsys
     assert e.value.code == 0
     printed = capsys.readouterr().out
     assert load_run_file(_write(tmp_path / "run.yaml", printed)) == RunFile()
-    assert yaml.safe_load(printed)["options"]["msckf"]["window"] == 30
+    assert yaml.safe_load(printed)["options"]["msckf"]["window"] == 10
     base = ["--data", str(sim_dir), "--duration", RUN_S]
     assert main(["run", *base, "--out", str(tmp_path / "plain")]) == 0
     assert main(["run", "--config", str(tmp_path / "run.yaml"), *base,

@@ -261,8 +261,8 @@ def test_innovations_are_chi2_distributed_on_consistent_data(window, tests):
     statistic ``sum chi2 / sum dof`` of all tested features (gate off: all
     accepted) lies in the 99.9 % band of chi^2(sum dof) / sum dof; with the gate on,
     the rejected fraction lies in the 99.9 % binomial band around 5 %. With the
-    paper's 10 clones and the default 30 (a longer window tests each track later and
-    less often: fewer, longer tests)."""
+    default (the paper's) 10 clones and with 30 (a longer window tests each track later
+    and less often: fewer, longer tests)."""
     s = msckf_synth.make(10.0, seed=2)
     inn = _run(s, chi2_gate=False, window=window).innovations
     assert inn.accepted.all() and len(inn.chi2) > tests

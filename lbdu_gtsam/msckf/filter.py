@@ -42,13 +42,15 @@ from lbdu_gtsam.vision.rig import EstimatorCamera
 class MsckfOptions:
     """Filter settings (``problem.options.msckf``).
 
-    ``window`` clones: 30 (1.5 s at 20 Hz; the paper's W=10 is ``--window 10``). On the
-    ablation protocol (3 s outage at 50 s, the shipped models, first seeds) 30 clones
-    lowered the mean APE of every mode on EuRoC's four test sequences (Learned+Learned
-    0.137 -> 0.107 m, Raw+Tuned 0.156 -> 0.116) and on TUM-VI's three (0.189 -> 0.134,
-    0.285 -> 0.195): a 0.5 s window gives the features too little parallax, and the
+    ``window`` clones (the paper's W=10, 0.5 s at 20 Hz). 30 are more accurate and 3x
+    slower: on the ablation protocol (3 s outage at 50 s, the shipped models, first
+    seeds) they lowered the mean APE of every mode on EuRoC's four test sequences
+    (Learned+Learned 0.137 -> 0.107 m, Raw+Tuned 0.156 -> 0.116) and on TUM-VI's three
+    (0.189 -> 0.134, 0.285 -> 0.196); 0.5 s gives the features little parallax, and the
     yaw, which the filter cannot observe, drifted on TUM-VI room2 to 0.19 rad while it
-    claimed 0.015. It costs about 3x the CPU (4x real time on one core). ``min_track_obs``
+    claimed 0.015. But the raw filter then runs at 7x real time on V1_01 with 150
+    features per frame (``lbdu bench msckf``), below the 20x this filter is held to, so
+    10 stays the default. ``min_track_obs``
     observations needed to use a track; ``max_update_features`` caps the features of
     one update, longest tracks first (as OpenVINS' ``max_msckf_in_update``);
     ``init_sigma`` initial std of ``[theta rad, v m/s, p m, b_g rad/s, b_a m/s^2]``
@@ -65,7 +67,7 @@ class MsckfOptions:
     but with the densities x10 it raises the position NEES on all three (mean 6.7 -> 8.5).
     """
 
-    window: int = 30
+    window: int = 10
     min_track_obs: int = 3
     max_update_features: int = 60
     chi2_gate: bool = True
