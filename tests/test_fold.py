@@ -287,4 +287,5 @@ def test_training_from_a_model_with_a_folded_gravity(euroc_root, tmp_path):
     plain = train(tiny, tmp_path / "a", init=m, **kw)
     refit = train(tiny, tmp_path / "b", init=m2, **kw)
     assert refit.calibration.gravity_mps2 == pytest.approx(GRAVITY_MPS2 + 0.05)
-    assert np.abs(refit.linear.c_a.detach().numpy() - plain.linear.c_a.detach().numpy()).max() > 1e-3
+    c_refit, c_plain = (m.linear.c_a.detach().numpy() for m in (refit, plain))
+    assert np.abs(c_refit - c_plain).max() > 1e-3

@@ -8,18 +8,17 @@ import dataclasses
 import gtsam
 import numpy as np
 import pytest
-
 import torch
 
 from lbdu_gtsam.fixed_calibration import GRAVITY_TERM, FixedCalibration, FoldedEffect
 from lbdu_gtsam.imu_model import bind_raw
 from lbdu_gtsam.models import ImuModel, ModelConfig
+from lbdu_gtsam.msckf.propagation import gravity_W, integrate_nav
 from lbdu_gtsam.preintegration import predict, preintegrate
+from lbdu_gtsam.smoother.graph import GraphOptions, ImuLink
 from lbdu_gtsam.training import losses
 from lbdu_gtsam.training.data import TrainSeq
 from lbdu_gtsam.training.trainer import fit_linear, make_chunks
-from lbdu_gtsam.msckf.propagation import gravity_W, integrate_nav
-from lbdu_gtsam.smoother.graph import GraphOptions, ImuLink
 from lbdu_gtsam.types import EUROC_NOISE, GRAVITY_MPS2, ImuSamples
 
 G_LOCAL = GRAVITY_MPS2 + 0.5   # m/s^2, as a folded gravity_magnitude of +0.5
@@ -54,6 +53,9 @@ def test_every_smoother_imu_factor_predicts_rest_with_the_local_gravity(mode):
 
 
 def test_training_residuals_at_rest_vanish_with_the_local_gravity():
+    """A level body at rest reading the local gravity: zero window residuals with the
+    model's gravity; with 9.81 the missing 0.5 m/s^2 integrates to ``e_v = 0.5 t`` and
+    ``e_p = 0.25 t^2``."""
     imu = _at_rest(0.2)
     T = torch.float64
     w = torch.as_tensor(imu.gyro_radps[None, :-1])

@@ -181,8 +181,8 @@ def horizon_set(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Ten
     J = torch.zeros(w.shape[0], 9, 6, dtype=w.dtype)
     with torch.no_grad():
         basis = covariance_basis(w, a, dt, lambda k, U, h: J.add_(U))
-        return HorizonSet(horizon_s, end_residuals(w, a, dt, R, v, p, gravity_mps2), basis, valid.to(w.dtype),
-                          J, seq, t0_s)
+        return HorizonSet(horizon_s, end_residuals(w, a, dt, R, v, p, gravity_mps2), basis,
+                          valid.to(w.dtype), J, seq, t0_s)
 
 
 def end_residuals(w: torch.Tensor, a: torch.Tensor, dt: torch.Tensor, R: torch.Tensor,

@@ -954,9 +954,10 @@ def init_from_tuned(model: ImuModel, gt_log_var: torch.Tensor, tuned: dict,
     floor: :data:`EXCESS0` of them, over the floor), the walk, start-bias error and GT
     floor are the tuned ones; the net then learns what varies."""
     net = model.noise
-    scale = EXCESS0 if noise_floor is NoiseFloor.TUNED else 1.0
+    scale = 1.0
     if noise_floor is NoiseFloor.TUNED:
         floor_at(model, tuned["white_psd"])
+        scale = EXCESS0
     with torch.no_grad():
         off = (torch.log(scale * torch.as_tensor(tuned["white_psd"], dtype=net.log_psd0.dtype))
                - net.log_psd0)
@@ -1108,7 +1109,8 @@ def _fold_calibration(model: ImuModel, seqs: list[TrainSeq], init: Path) -> list
     """``init``'s fixed calibration (folded effects) carried into ``model`` and removed
     from the training samples, so the stages continue on the corrected measurements; a
     folded ``gravity_magnitude`` is the gravity every loss then integrates with
-    (``model.calibration.gravity_mps2``). (The normalization stays ``init``'s: :func:`_load_bias_stages` checks it on the raw data.)"""
+    (``model.calibration.gravity_mps2``). (The normalization stays ``init``'s:
+    :func:`_load_bias_stages` checks it on the raw data.)"""
     from lbdu_gtsam.model_dir import load_model
     from lbdu_gtsam.training.data import recalibrated
 

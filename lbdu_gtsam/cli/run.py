@@ -66,7 +66,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="initial state from ground truth (default) or a static alignment")
     p.add_argument("--duration", type=positive_float, metavar="S", help="stop S s after the start")
     p.add_argument("--sigma-px", type=positive_float, help="feature noise std in px (default 1)")
-    p.add_argument("--window", type=positive_int, help="MSCKF clone window (default 10, the paper's; 30: more accurate, 3x slower)")
+    p.add_argument("--window", type=positive_int,
+                   help="MSCKF clone window (default 10, the paper's; 30: more accurate, 3x slower)")
     p.add_argument("--max-imu-gap", type=positive_float, metavar="S",
                    help="longest IMU sample interval that is not a gap, s (default 5 x the "
                    "median interval: 25 ms at 200 Hz)")
