@@ -1,9 +1,9 @@
 """Models shipped inside the package: ``--model euroc`` and ``--model tumvi``.
 
 Each shipped model is an ordinary model directory (``lbdu train`` output) under
-``lbdu_gtsam/pretrained/NAME/``, with ``reference.json``: an open-loop number it gave
-on one test sequence when it was shipped (:func:`record_reference`), which
-``tests/test_pretrained.py`` reproduces to 1e-6. Its ``config.json`` ``meta.provenance``
+``lbdu_gtsam/pretrained/NAME/``, with ``reference.json``: the numbers it gave on one
+test sequence when it was shipped (:func:`record_reference`: the open-loop AOE and the
+means of its accel and noise stages), which ``tests/test_pretrained.py`` reproduces to 1e-6. Its ``config.json`` ``meta.provenance``
 records how it was trained (:func:`provenance`: command, commit, split, preset, seed,
 checksums of the training data and of the weights).
 
@@ -18,6 +18,8 @@ import hashlib
 import json
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from lbdu_gtsam.errors import DataError
 
@@ -76,26 +78,38 @@ def provenance(seq_dirs: list[Path], preset: str, seed: int) -> dict:
 
 
 def open_loop_number(model_dir: Path, seq_dir: Path) -> dict:
-    """The number a shipped model must reproduce: mean and max open-loop AOE (deg) of
-    ``lbdu integrate --mode learned`` on ``seq_dir``."""
+    """The numbers a shipped model must reproduce on ``seq_dir``: mean and max open-loop
+    AOE (deg) of ``lbdu integrate --mode learned`` (the gyro's Linear stage and bias
+    ODE), and the sequence means of what its other parts give: the Linear-calibrated
+    accelerometer (m/s^2), the accel bias rolled out by the ODE from zero (m/s^2) and
+    the uncertainty net's log densities (so a retrained accel or noise stage is caught
+    too, not only the gyro)."""
+    from lbdu_gtsam.imu_model import (LearnedBiasDynamics, calibrated_imu, learned_noise_psd,
+                                      ode_measurements)
     from lbdu_gtsam.io.asl import load_sequence
     from lbdu_gtsam.model_dir import load_model
     from lbdu_gtsam.training.openloop import integrate_mode
 
     seq = load_sequence(seq_dir)
-    res, _ = integrate_mode(seq, "learned", load_model(model_dir))
+    model = load_model(model_dir)
+    res, _ = integrate_mode(seq, "learned", model)
+    imu = calibrated_imu(model, seq.imu)
+    mean = (lambda a: [float(x) for x in np.mean(a, axis=0)])
     return {"sequence": seq.name, "mode": "learned", "aoe_mean_deg": float(res["aoe_mean_deg"]),
-            "aoe_max_deg": float(res["aoe_max_deg"])}
+            "aoe_max_deg": float(res["aoe_max_deg"]),
+            "linear_accel_mean_mps2": mean(ode_measurements(model, imu).accel_mps2),
+            "ode_accel_bias_mean_mps2": mean(LearnedBiasDynamics(model, imu).trajectory(
+                np.zeros(6))[:, 3:]),
+            "noise_log_psd_mean": mean(np.log(learned_noise_psd(model, imu)))}
 
 
 def record_reference(model_dir: Path, seq_dir: Path) -> dict:
-    """Write ``reference.json`` (the open-loop number and the weights' SHA-256)."""
+    """Write ``reference.json`` (:func:`open_loop_number` and the weights' SHA-256)."""
     from lbdu_gtsam.io.atomic import write_text
     from lbdu_gtsam.model_dir import WEIGHTS
 
     ref = {**open_loop_number(model_dir, seq_dir),
-           "command": f"lbdu integrate --data {seq_dir.name} --model {model_dir.name} "
-                      "--mode learned",
+           "command": f"python -m lbdu_gtsam.pretrained {model_dir.name} {seq_dir.name}",
            "weights_sha256": sha256(model_dir / WEIGHTS), "commit": git_commit()}
     write_text(model_dir / REFERENCE, json.dumps(ref, indent=2) + "\n")
     return ref

@@ -1,5 +1,6 @@
 """Shipped models: ``--model euroc|tumvi`` resolution, provenance, and each shipped
-model reproducing the open-loop number recorded when it was shipped."""
+model reproducing the numbers recorded when it was shipped (open-loop AOE, and the
+sequence means of its accel Linear stage, accel bias ODE and uncertainty net)."""
 
 import hashlib
 import json
@@ -58,3 +59,5 @@ def test_shipped_model_reproduces_its_recorded_open_loop_number(name, data_root,
     now = pretrained.open_loop_number(model, seq)
     assert now["aoe_mean_deg"] == pytest.approx(ref["aoe_mean_deg"], rel=1e-6, abs=1e-9)
     assert now["aoe_max_deg"] == pytest.approx(ref["aoe_max_deg"], rel=1e-6, abs=1e-9)
+    for key in ("linear_accel_mean_mps2", "ode_accel_bias_mean_mps2", "noise_log_psd_mean"):
+        assert now[key] == pytest.approx(ref[key], rel=1e-6, abs=1e-9), key
