@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from lbdu_gtsam import so3
+from lbdu_gtsam.choices import CameraPath
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval.align import align
 from lbdu_gtsam.eval.grid import Cell
@@ -181,7 +182,8 @@ def run_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
 
     ``ctx``: ``sequences`` {name: {"path", "dataset"}}, ``models`` {dataset or '*': dir},
     optional ``duration_s``, ``options`` (the estimator options that differ from the
-    defaults, a nested dict: :func:`lbdu_gtsam.options.overrides`), ``vision`` (default simulate).
+    defaults, a nested dict: :func:`lbdu_gtsam.options.overrides`), ``vision`` (default simulate),
+    ``camera_path`` (default ground-truth).
     Returns the runner's metrics plus ``dataset``, the NEES means, ``recovery_rpe_m``
     (outage cells) and ``timing`` (wall-clock: differs between runs, unlike the rest).
     """
@@ -200,7 +202,8 @@ def run_cell(cell: Cell, cell_dir: Path, ctx: dict) -> dict:
                     distortion=proto.get("distortion"), seed=cell.seed, init="gt",
                     duration_s=ctx.get("duration_s"),
                     options=from_mapping(EstimatorOptions, ctx.get("options")),
-                    integration=ctx.get("integration"))
+                    integration=ctx.get("integration"),
+                    camera_path=ctx.get("camera_path", CameraPath.GROUND_TRUTH))
     result, metrics = run(cfg, cell_dir, seq)
     if metrics.get("diverged"):
         return diverged_cell(metrics, seq.dataset)

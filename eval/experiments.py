@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lbdu_gtsam.choices import Integration
+from lbdu_gtsam.choices import CameraPath, Integration
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval import report
 from lbdu_gtsam.eval.cells import run_cell, run_motion_cell, run_openloop_cell
@@ -237,7 +237,8 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
                    workers: int | None = None, ray_address: str | None = None,
                    options: EstimatorOptions | None = None,
                    argv: list[str] | None = None,
-                   integration: Integration | None = None) -> SweepResult:
+                   integration: Integration | None = None,
+                   camera_path: CameraPath = CameraPath.GROUND_TRUTH) -> SweepResult:
     """Run (or resume) experiment ``name`` into ``out``; returns the sweep result.
 
     A rerun into the same ``out`` skips finished cells; it must use the same settings
@@ -245,7 +246,8 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
     cached cells would otherwise mix with new ones. More repeats are allowed.
     ``options``: the estimators' settings; config.json records those that differ
     from the defaults. ``integration``: every cell's scheme (None: its model's, else
-    midpoint; :func:`lbdu_gtsam.model_dir.resolve_integration`).
+    midpoint; :func:`lbdu_gtsam.model_dir.resolve_integration`). ``camera_path``: what
+    the cells' synthetic camera follows (:mod:`lbdu_gtsam.vision.camera_path`).
     """
     from lbdu_gtsam.options import EstimatorOptions, overrides
     from lbdu_gtsam.runner import ESTIMATORS
@@ -275,7 +277,10 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
     settings = {"experiment": name, "data": str(Path(data).resolve()), "models": models,
                 "sequences": seqs, "estimators": estimators, "duration_s": duration_s,
                 "outage_start_s": outage_start_s, "options": changed,
-                **({"integration": str(integration)} if integration is not None else {})}
+                **({"integration": str(integration)} if integration is not None else {}),
+                # Recorded when not the default, so that run directories from before it resume.
+                **({"camera_path": str(camera_path)}
+                   if camera_path != CameraPath.GROUND_TRUTH else {})}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     _check_resume(out, settings)
@@ -287,7 +292,8 @@ def run_experiment(name: str, data: Path, out: Path, *, models: dict[str, str] |
               "cells": [c.key for c in cells]}
     write_text(out / "config.json", dumps(config) + "\n")
     ctx = {"sequences": seqs, "models": models, "duration_s": duration_s,
-           "options": changed, "integration": None if integration is None else str(integration)}
+           "options": changed, "integration": None if integration is None else str(integration),
+           "camera_path": str(camera_path)}
     res = run_cells(exp.cell, cells, out, ctx, executor=executor, workers=workers,
                     ray_address=ray_address)
     write_metrics(out, cells, res)

@@ -70,6 +70,13 @@ class NoiseMode(Choice):
     LEARNED_FLOORED = "learned-floored"
 
 
+class CameraPath(Choice):
+    """The path of the semi-synthetic camera (:mod:`lbdu_gtsam.vision.camera_path`):
+    the ground truth as recorded, or with the reference's jitter taken out."""
+    GROUND_TRUTH = "ground-truth"
+    SMOOTHED = "smoothed"
+
+
 class InitMode(Choice):
     """Initial state from the ground truth or from a static alignment."""
     GT = "gt"

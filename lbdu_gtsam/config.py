@@ -7,7 +7,7 @@ A run file (:class:`RunFile`, ``lbdu run --print-config`` writes the defaults)::
     estimator: msckf          # msckf | smoother | batch
     imu: {model: null, bias: raw, noise: fixed, max_gap_s: null, gaps: error,
           integration: null}  # null: the model's scheme, else midpoint
-    vision: {source: simulate, seed: 0}
+    vision: {source: simulate, seed: 0, camera_path: ground-truth}   # or smoothed
     protocols: {outage: null, distortion: null}
     init: {mode: gt, start_ns: null}
     duration_s: null
@@ -28,6 +28,7 @@ and the same ``options`` as a run's::
     experiment: nominal
     data: /data                 # root holding euroc/ and/or tumvi/
     imu: {models: [euroc=runs/euroc_model], integration: null}
+    vision: {camera_path: ground-truth}
     grid: {repeats: 3, estimators: [msckf, smoother], sequences: null, duration_s: null}
     protocols: {outage_start_s: 50.0}
     executor: {kind: local, workers: null, ray_address: null}
@@ -42,8 +43,8 @@ from pathlib import Path
 
 import yaml
 
-from lbdu_gtsam.choices import (BiasMode, Distortion, EstimatorName, Executor, ImuGapMode,
-                                InitMode, Integration, NoiseMode)
+from lbdu_gtsam.choices import (BiasMode, CameraPath, Distortion, EstimatorName, Executor,
+                                ImuGapMode, InitMode, Integration, NoiseMode)
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval.experiments import OUTAGE_START_S
 from lbdu_gtsam.options import EstimatorOptions, from_mapping, to_mapping
@@ -65,10 +66,12 @@ class ImuSection:
 
 @dataclass(frozen=True)
 class VisionSection:
-    """``source``: simulate | tracks:FILE | klt | none; ``seed`` of the synthetic tracks."""
+    """``source``: simulate | tracks:FILE | klt | none; ``seed`` of the synthetic tracks;
+    ``camera_path``: what the synthetic camera follows (:mod:`lbdu_gtsam.vision.camera_path`)."""
 
     source: str = "simulate"
     seed: int = 0
+    camera_path: CameraPath = CameraPath.GROUND_TRUTH
 
 
 @dataclass(frozen=True)
@@ -170,7 +173,7 @@ def to_run_config(rf: RunFile):
                      distortion=rf.protocols.distortion, seed=rf.vision.seed, init=rf.init.mode,
                      duration_s=rf.duration_s, options=rf.options, start_ns=rf.init.start_ns,
                      max_imu_gap_s=rf.imu.max_gap_s, imu_gaps=rf.imu.gaps,
-                     integration=rf.imu.integration)
+                     integration=rf.imu.integration, camera_path=rf.vision.camera_path)
 
 
 def run_file_of(cfg) -> RunFile:
@@ -183,7 +186,7 @@ def run_file_of(cfg) -> RunFile:
     return RunFile(data=Path(cfg.data).resolve(), estimator=str(cfg.estimator),
                    imu=ImuSection(model, cfg.bias, cfg.noise, cfg.max_imu_gap_s, cfg.imu_gaps,
                                   cfg.integration),
-                   vision=VisionSection(vision, cfg.seed),
+                   vision=VisionSection(vision, cfg.seed, cfg.camera_path),
                    protocols=ProtocolsSection(cfg.outage, cfg.distortion),
                    init=InitSection(cfg.init, cfg.start_ns), duration_s=cfg.duration_s,
                    options=cfg.options)
@@ -247,12 +250,20 @@ class ExecutorSection:
 
 
 @dataclass(frozen=True)
+class CameraPathSection:
+    """``camera_path``: what every cell's synthetic camera follows (:class:`VisionSection`)."""
+
+    camera_path: CameraPath = CameraPath.GROUND_TRUTH
+
+
+@dataclass(frozen=True)
 class ExperimentFile:
     """An experiment as a YAML file (module doc)."""
 
     experiment: str | None = None
     data: Path | None = None
     imu: ModelsSection = field(default_factory=ModelsSection)
+    vision: CameraPathSection = field(default_factory=CameraPathSection)
     grid: GridSection = field(default_factory=GridSection)
     protocols: OutageStartSection = field(default_factory=OutageStartSection)
     executor: ExecutorSection = field(default_factory=ExecutorSection)

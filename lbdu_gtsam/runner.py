@@ -36,8 +36,8 @@ from typing import TYPE_CHECKING, Callable, Iterator
 
 import numpy as np
 
-from lbdu_gtsam.choices import (BiasMode, Distortion, EstimatorName, ImuGapMode, InitMode,
-                                Integration, NoiseMode)
+from lbdu_gtsam.choices import (BiasMode, CameraPath, Distortion, EstimatorName, ImuGapMode,
+                                InitMode, Integration, NoiseMode)
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.estimator import EstimationProblem, EstimatorResult, default_options
 from lbdu_gtsam.health import assess
@@ -78,12 +78,14 @@ class RunConfig:
     max_imu_gap_s: float | None = None  # None: IMU_GAP_PERIODS x the median interval
     imu_gaps: ImuGapMode = ImuGapMode.ERROR
     integration: Integration | None = None  # None: the model's scheme, else midpoint
+    camera_path: CameraPath = CameraPath.GROUND_TRUTH   # --vision simulate's camera
 
     def __post_init__(self) -> None:
         self.bias = BiasMode.parse(self.bias, "--bias")
         self.noise = NoiseMode.parse(self.noise, "--noise")
         self.init = InitMode.parse(self.init, "--init")
         self.imu_gaps = ImuGapMode.parse(self.imu_gaps, "--imu-gaps")
+        self.camera_path = CameraPath.parse(self.camera_path, "--camera-path")
         if self.integration is not None:
             self.integration = Integration.parse(self.integration, "--integration")
         if self.distortion is not None:
@@ -101,21 +103,23 @@ def load_estimator(name: str) -> Callable[[EstimationProblem], EstimatorResult]:
     return getattr(importlib.import_module(module), func)
 
 
-def make_tracks(seq: Sequence, vision: str, seed: int,
-                distortion: str | None = None) -> tuple[object, dict]:
+def make_tracks(seq: Sequence, vision: str, seed: int, distortion: str | None = None,
+                camera_path: CameraPath = CameraPath.GROUND_TRUTH) -> tuple[object, dict]:
     """Tracks for ``--vision`` and notes: ``simulate``, ``tracks:FILE`` (saved tracks
     or an EqVIO csv), ``klt`` (the sequence's images) or ``none`` (IMU only).
 
     ``distortion`` (a ``--distortion`` spec) is applied to the images for ``klt``,
-    which then tracks the shifted images; the caller applies it to the other tracks."""
+    which then tracks the shifted images; the caller applies it to the other tracks.
+    ``camera_path``: the path ``simulate``'s camera follows (:mod:`lbdu_gtsam.vision.camera_path`)."""
     from lbdu_gtsam.io.asl import require_calib
 
     if vision == "none":
         return None, {"vision": "none"}
     calib = require_calib(seq, f"--vision {vision}")
     if vision == "simulate":
-        from lbdu_gtsam.vision.synth import simulate_tracks
-        return simulate_tracks(seq, seed=seed), {"vision": "simulate", "seed": seed}
+        from lbdu_gtsam.vision.synth import SynthConfig, simulate_tracks
+        return (simulate_tracks(seq, seed=seed, config=SynthConfig(camera_path=camera_path)),
+                {"vision": "simulate", "seed": seed, "camera_path": str(camera_path)})
     if vision == "klt":
         from lbdu_gtsam.vision.klt import track_klt
         if not seq.image_paths:
@@ -155,7 +159,7 @@ def build_problem(cfg: RunConfig, seq: Sequence | None = None) -> tuple[Estimati
     if cfg.model is not None and (cfg.bias, cfg.noise) != ("raw", "fixed"):
         from lbdu_gtsam.model_dir import check_domain
         check_domain(cfg.model, seq)
-    tracks, notes = make_tracks(seq, cfg.vision, cfg.seed, cfg.distortion)
+    tracks, notes = make_tracks(seq, cfg.vision, cfg.seed, cfg.distortion, cfg.camera_path)
     options, end_ns = cfg.options, None
     T_file = notes.pop("T_BC_file", None)
     if T_file is not None:

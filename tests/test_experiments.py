@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from lbdu_gtsam import so3
+from lbdu_gtsam.choices import CameraPath
 from lbdu_gtsam.cli import main
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.eval import figures
@@ -190,6 +191,13 @@ def test_nominal_end_to_end_and_report_regenerates(sim_root, zero_model, tmp_pat
     with pytest.raises(DataError, match="other settings"):
         run_experiment("nominal", sim_root, out, sequences=["simA"], estimators=["msckf"],
                        models={"*": str(zero_model)}, duration_s=3.0)
+    # The synthetic camera's path reaches every cell, and another one is another setting.
+    assert json.loads((cell_dir / "run.json").read_text())["notes"]["camera_path"] == \
+        "ground-truth"
+    with pytest.raises(DataError, match=r"other settings \(camera_path\)"):
+        run_experiment("nominal", sim_root, out, sequences=["simA"], estimators=["msckf"],
+                       models={"*": str(zero_model)}, duration_s=DURATION_S,
+                       camera_path=CameraPath.SMOOTHED)
 
 
 def test_bad_inputs_are_data_errors(sim_root, tmp_path, capsys) -> None:

@@ -91,6 +91,18 @@ def model_dir(text: str):
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+def add_camera_path(p: argparse.ArgumentParser) -> None:
+    """``--camera-path``: what the semi-synthetic camera follows
+    (:mod:`lbdu_gtsam.vision.camera_path`)."""
+    from lbdu_gtsam.choices import CameraPath
+
+    p.add_argument("--camera-path", default=None, choices=CameraPath.values(),
+                   help="--vision simulate: the camera follows the ground truth as recorded "
+                        "(ground-truth, the default) or with the reference's attitude jitter "
+                        "and glitches replaced by the gyro's increments and its position "
+                        "smoothed (smoothed); metrics stay against the recorded ground truth")
+
+
 def add_integration(p: argparse.ArgumentParser) -> None:
     """``--integration``: the IMU integration scheme (:mod:`lbdu_gtsam.integration`)."""
     from lbdu_gtsam.choices import Integration

@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lbdu_gtsam.cli.args import (add_integration, add_overwrite, nonneg_float, positive_float,
-                                 positive_int)
+from lbdu_gtsam.cli.args import (add_camera_path, add_integration, add_overwrite, nonneg_float,
+                                 positive_float, positive_int)
 
 # Each flag's place in the config file (lbdu_gtsam.config.ExperimentFile); a flag given wins.
 FLAG_KEYS = {"name": "experiment", "data": "data", "model": "imu.models",
-             "integration": "imu.integration",
+             "integration": "imu.integration", "camera_path": "vision.camera_path",
              "repeats": "grid.repeats", "duration": "grid.duration_s",
              "outage_start": "protocols.outage_start_s", "executor": "executor.kind",
              "workers": "executor.workers", "ray_address": "executor.ray_address"}
@@ -42,6 +42,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="model directory from `lbdu train`, for every dataset or, as "
                    "euroc=DIR / tumvi=DIR, for one (repeatable)")
     add_integration(p)
+    add_camera_path(p)
     p.add_argument("--out", required=True, type=Path, help="run directory")
     add_overwrite(p)
     p.add_argument("--repeats", type=positive_int,
@@ -68,7 +69,8 @@ def _csv(s: str | None) -> list[str] | None:
 def _command(args: argparse.Namespace) -> list[str]:
     """The command line equivalent to ``args`` (what config.json records to rerun)."""
     cmd = ["lbdu", "experiment"] + ([args.name] if args.name else [])
-    for flag in ("config", "data", "model", "integration", "out", "repeats", "estimators",
+    for flag in ("config", "data", "model", "integration", "camera_path", "out", "repeats",
+                 "estimators",
                  "sequences",
                  "duration", "outage_start", "executor", "ray_address", "workers"):
         v = getattr(args, flag)
@@ -105,7 +107,8 @@ def _run(args: argparse.Namespace) -> int:
                          duration_s=grid.duration_s,
                          outage_start_s=ef.protocols.outage_start_s, executor=ex.kind.value,
                          workers=ex.workers, ray_address=ex.ray_address, options=ef.options,
-                         argv=_command(args), integration=ef.imu.integration)
+                         argv=_command(args), integration=ef.imu.integration,
+                         camera_path=ef.vision.camera_path)
     print(f"{len(res.results)} cells done ({res.skipped} cached), {len(res.failed)} failed "
           f"-> {args.out / 'tables.md'}")
     for key, tb in res.failed.items():

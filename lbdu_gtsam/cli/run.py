@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from lbdu_gtsam.cli.args import (add_integration, add_overwrite, model_dir, nonneg_int,
+from lbdu_gtsam.cli.args import (add_camera_path, add_integration, add_overwrite, model_dir, nonneg_int,
                                  positive_float, positive_int)
 
 # Each flag's place in the config file (lbdu_gtsam.config.RunFile); a flag given wins.
@@ -16,7 +16,7 @@ FLAG_KEYS = {"data": "data", "estimator": "estimator", "model": "imu.model", "bi
              "init": "init.mode", "duration": "duration_s",
              "sigma_px": "options.camera.sigma_px", "window": "options.msckf.window",
              "max_imu_gap": "imu.max_gap_s", "imu_gaps": "imu.gaps",
-             "integration": "imu.integration"}
+             "integration": "imu.integration", "camera_path": "vision.camera_path"}
 
 
 class _PrintConfig(argparse.Action):
@@ -57,6 +57,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="datasheet noise densities (default fixed) or the learned uncertainty "
                    "model")
     add_integration(p)
+    add_camera_path(p)
     p.add_argument("--vision",
                    help="simulate (default) | tracks:FILE (saved tracks or EqVIO csv) | klt | none")
     p.add_argument("--outage", metavar="S:D", help="drop all features from S s for D s")

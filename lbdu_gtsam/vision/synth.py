@@ -1,7 +1,8 @@
 """Semi-synthetic feature tracks: real trajectory, real camera, simulated scene.
 
 The camera follows the ground truth at the sequence's real image stamps,
-``T_WC(t) = T_WB(t) T_BC``, and sees a static map of points on the walls, floor
+``T_WC(t) = T_WB(t) T_BC`` (as recorded, or smoothed: ``SynthConfig.camera_path``,
+:mod:`lbdu_gtsam.vision.camera_path`), and sees a static map of points on the walls, floor
 and ceiling of a box a few metres larger than the trajectory (seen from inside a
 convex box, no point hides another). A KLT-like tracker keeps up to
 ``max_features`` tracks: a track lives while its point is in front of the camera,
@@ -21,9 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from lbdu_gtsam import se3, so3
+from lbdu_gtsam.choices import CameraPath
 from lbdu_gtsam.errors import DataError
 from lbdu_gtsam.types import CameraCalib, GroundTruth, Sequence, median_rate_hz
 from lbdu_gtsam.vision import camera
+from lbdu_gtsam.vision.camera_path import smoothed_ground_truth
 from lbdu_gtsam.vision.tracks import FeatureTracks
 
 
@@ -53,6 +56,7 @@ class SynthConfig:
     outlier_offset_px: tuple[float, float] = (5.0, 30.0)
     outlier_jump_px: tuple[float, float] = (20.0, 150.0)
     time_jitter_s: float = 0.0       # std of per-observation timing error (off)
+    camera_path: CameraPath = CameraPath.GROUND_TRUTH
 
     def __post_init__(self) -> None:
         checks = {"max_features": self.max_features >= 1,
@@ -66,6 +70,8 @@ class SynthConfig:
             if not ok:
                 raise DataError("SynthConfig", f"invalid value {getattr(self, name)!r}",
                                 field=name)
+        object.__setattr__(self, "camera_path",
+                           CameraPath.parse(self.camera_path, "SynthConfig", "camera_path"))
 
 
 @dataclass
@@ -93,6 +99,8 @@ def simulate(seq: Sequence, *, seed: int, config: SynthConfig | None = None) -> 
             raise DataError(seq.path, f"semi-synthetic tracks need the sequence's {name}",
                             field=name)
     calib, gt = seq.calib, seq.gt
+    if cfg.camera_path == CameraPath.SMOOTHED:
+        gt = smoothed_ground_truth(gt, seq.imu)
     rng = np.random.default_rng(seed)
 
     t_ns = np.asarray(seq.cam_t_ns, dtype=np.int64)

@@ -1,0 +1,130 @@
+"""The path the semi-synthetic camera follows: the ground truth as recorded, or with
+the reference's own jitter taken out (``--camera-path smoothed``).
+
+Motion capture's attitude jitters and, near its dropouts, glitches. Against the integrated
+gyro over 0.1 s windows TUM-VI room2's mocap is off by 0.21 deg (median; p99 2.1 deg),
+EuRoC V1_03's Vicon by 0.04 deg (p99 0.37 deg); within 0.2 s of a room2 dropout 44 % of
+the windows are off by more than 1 deg, beyond 2 s 1 %. Its position jitters by about
+1 mm (EuRoC: 0.1 mm). A synthetic camera that follows the recorded path sees every
+feature of a frame move with that jitter at once: a frame-common error that no camera on
+the real rig makes, that the estimators take for motion, and that the real IMU
+contradicts. ``smoothed`` keeps the reference's attitude above a time scale
+(``attitude_window_s``) and takes the gyro's increments below it, and fits the position
+locally; the dataset's ground truth stays the reference every metric is scored against.
+
+Per contiguous stretch of the ground truth (split where it has gaps,
+:meth:`~lbdu_gtsam.types.GroundTruth.gaps`), with ``R_g(t)`` the gyro integrated over the
+stretch (midpoint rule) after removing its median bias against the reference (over
+``bias_window_s`` windows),
+
+    C(t) = R_gt(t) R_g(t)^T                (world frame: what the gyro misses; slow)
+    R(t) = C_s(t) R_g(t),   C_s = C_0 Exp(SavGol_2(median(Log(C_0^T C))))
+
+the median filter (``glitch_window_s``) takes out the glitches, the quadratic
+Savitzky-Golay filter (``attitude_window_s``) the jitter. ``C`` changes as fast as the
+world-frame integral of what the bias removal left (a drift), so the filters pass it. The
+position is a cubic Savitzky-Golay fit over ``position_window_s``. What the smoothed path
+carries from the IMU is its error below ``attitude_window_s`` (its white noise and, on a
+fast turn, its scale error: 0.1 % of a 90 deg turn is 0.09 deg), small against the jitter
+it replaces on TUM-VI. Stretches shorter than a window are kept as recorded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.ndimage import median_filter
+from scipy.signal import savgol_filter
+
+from lbdu_gtsam import so3
+from lbdu_gtsam.types import GroundTruth, ImuSamples
+
+
+@dataclass(frozen=True)
+class SmoothingOptions:
+    """Time scales of :func:`smoothed_ground_truth`, s (module doc)."""
+
+    attitude_window_s: float = 1.0
+    glitch_window_s: float = 0.25
+    position_window_s: float = 0.25
+    bias_window_s: float = 0.2
+
+
+def smoothed_ground_truth(gt: GroundTruth, imu: ImuSamples,
+                          opts: SmoothingOptions = SmoothingOptions()) -> GroundTruth:
+    """``gt`` with its attitude made consistent with the gyro and its position smoothed
+    (module doc), at the same stamps; the other fields as they are."""
+    R = gt.R_WB.copy()
+    p = gt.p_WB.copy()
+    rate_hz = 1e9 / np.median(np.diff(gt.t_ns))
+    window = _samples(opts.attitude_window_s, rate_hz)
+    for s in _stretches(gt):
+        t_ns = gt.t_ns[s]
+        if len(t_ns) <= window:
+            continue
+        R_g = _gyro_attitude(imu, t_ns, _gyro_bias(imu, t_ns, gt.R_WB[s], opts.bias_window_s))
+        R[s] = _smoothed_attitude(gt.R_WB[s], R_g, window, _samples(opts.glitch_window_s, rate_hz))
+        p[s] = savgol_filter(gt.p_WB[s], _samples(opts.position_window_s, rate_hz), 3, axis=0,
+                             mode="interp")
+    return replace(gt, p_WB=p, q_WB_wxyz=so3.quat_from_matrix(R))
+
+
+def _samples(window_s: float, rate_hz: float) -> int:
+    """An odd window length in samples, at least 5."""
+    return max(5, int(round(window_s * rate_hz)) | 1)
+
+
+def _stretches(gt: GroundTruth) -> list[slice]:
+    """Index ranges of ``gt`` between its gaps."""
+    cut = np.flatnonzero(np.diff(gt.t_ns) * 1e-9 > gt.max_interp_gap_s) + 1
+    edges = np.r_[0, cut, len(gt)]
+    return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def _gyro_attitude(imu: ImuSamples, t_ns: np.ndarray, b_g: np.ndarray) -> np.ndarray:
+    """The gyro (less ``b_g``) integrated from ``t_ns[0]``, at ``t_ns`` (N,3,3); the identity
+    at ``t_ns[0]``. Midpoint rule (the mean of a step's two samples; a zero-order hold would
+    lag the path by half a sample); a query inside a step takes that step's rate up to it."""
+    t = imu.t_ns
+    k0 = max(int(np.searchsorted(t, t_ns[0], side="right")) - 1, 0)
+    k1 = min(int(np.searchsorted(t, t_ns[-1], side="right")), len(t) - 1)
+    g = imu.gyro_radps[k0:k1 + 1] - b_g
+    w = 0.5 * (g[:-1] + g[1:])
+    starts = np.r_[t_ns[0], t[k0 + 1:k1]].astype(np.int64)
+    ends = np.r_[t[k0 + 1:k1], max(t[k1], t_ns[-1])].astype(np.int64)
+    dR = so3.exp(w * ((ends - starts) * 1e-9)[:, None])
+    R = np.empty((len(starts), 3, 3))
+    R[0] = np.eye(3)
+    for j in range(len(dR) - 1):
+        R[j + 1] = R[j] @ dR[j]
+    j = np.clip(np.searchsorted(starts, t_ns, side="right") - 1, 0, len(starts) - 1)
+    return R[j] @ so3.exp(w[j] * ((t_ns - starts[j]) * 1e-9)[:, None])
+
+
+def _gyro_bias(imu: ImuSamples, t_ns: np.ndarray, R_gt: np.ndarray, window_s: float) -> np.ndarray:
+    """The gyro's bias (3,) rad/s against ``R_gt`` over one stretch: the median over
+    ``window_s`` windows of (gyro increment - reference increment) / window, both in the
+    body frame (first order: the bias step is small against the window's rotation)."""
+    n = int(np.searchsorted(t_ns, t_ns[0] + int(window_s * 1e9)))
+    if n < 1 or n >= len(t_ns):
+        return np.zeros(3)
+    R_g = _gyro_attitude(imu, t_ns, np.zeros(3))
+    dt = (t_ns[n:] - t_ns[:-n]) * 1e-9
+    inc_g = so3.log(np.swapaxes(R_g[:-n], -1, -2) @ R_g[n:])
+    inc_gt = so3.log(np.swapaxes(R_gt[:-n], -1, -2) @ R_gt[n:])
+    return np.median((inc_g - inc_gt) / dt[:, None], axis=0)
+
+
+def _smoothed_attitude(R_gt: np.ndarray, R_g: np.ndarray, window: int,
+                       glitch_window: int) -> np.ndarray:
+    """``C_s R_g`` (module doc) over one stretch; ``R_gt`` itself if shorter than a window."""
+    n = len(R_gt)
+    if n <= window:
+        return R_gt
+    C = R_gt @ np.swapaxes(R_g, -1, -2)
+    C0 = C[n // 2]
+    c = so3.log(C0.T[None] @ C)
+    c = median_filter(c, size=(glitch_window, 1), mode="nearest")
+    c = savgol_filter(c, window, 2, axis=0, mode="interp")
+    return C0[None] @ so3.exp(c) @ R_g
