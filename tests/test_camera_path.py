@@ -2,6 +2,7 @@
 reference with jitter, glitches and a dropout, a gyro with a bias."""
 
 import numpy as np
+import pytest
 
 from lbdu_gtsam import so3
 from lbdu_gtsam.types import GroundTruth, ImuSamples
@@ -96,3 +97,20 @@ def test_simulate_and_lbdu_run_follow_the_smoothed_path_when_asked(tmp_path):
     run = json.loads((out / "run.json").read_text())
     assert run["config"]["vision"]["camera_path"] == "smoothed"
     assert run["notes"]["camera_path"] == "smoothed"
+
+
+def test_reference_jitter_reads_the_planted_jitter():
+    """``lbdu info``'s jitter: 0.2 deg per axis of white attitude jitter makes the 0.1 s
+    increments disagree with the gyro by a Maxwell-distributed angle of scale sqrt(2) 0.2
+    deg (median 1.538 x that); 1 mm of position noise leaves sqrt(1 - 4/31) mm rms
+    about a cubic fit over 31 samples."""
+    from lbdu_gtsam.vision.camera_path import reference_jitter
+
+    imu, gt, R_true, p_true = _problem(np.random.default_rng(2))
+    exact = reference_jitter(GroundTruth(gt.t_ns, p_true, so3.quat_from_matrix(R_true)), imu)
+    assert exact.attitude_median_deg < 0.01 and max(exact.position_rms_mm) < 0.05
+    R_jit = R_true @ so3.exp(np.random.default_rng(3).normal(0, np.deg2rad(0.2), (len(gt), 3)))
+    p_jit = p_true + np.random.default_rng(4).normal(0, 1e-3, p_true.shape)
+    j = reference_jitter(GroundTruth(gt.t_ns, p_jit, so3.quat_from_matrix(R_jit)), imu)
+    assert j.attitude_median_deg == pytest.approx(1.538 * np.sqrt(2) * 0.2, rel=0.1)
+    np.testing.assert_allclose(j.position_rms_mm, np.sqrt(1 - 4 / 31), rtol=0.1)

@@ -72,6 +72,7 @@ def summarize(seq: Sequence) -> dict[str, Any]:
             "gaps": len(gaps), "gap_threshold_s": gt.max_interp_gap_s,
             "velocity": gt.v_WB is not None, "biases": gt.b_g is not None,
             "orientation": not bool(np.isnan(gt.q_WB_wxyz).all()),
+            "jitter": _jitter(seq),
         }
     if seq.cam_t_ns is not None:
         out["camera"] = {"frames": len(seq.cam_t_ns), "rate_hz": _rate_hz(seq.cam_t_ns),
@@ -83,6 +84,20 @@ def summarize(seq: Sequence) -> dict[str, Any]:
                         "distortion_coeffs": c.distortion.tolist(), "T_BC": c.T_BC.tolist(),
                         "rate_hz": c.rate_hz}
     return out
+
+
+def _jitter(seq: Sequence) -> dict[str, Any] | None:
+    """The ground truth against the gyro (:func:`~lbdu_gtsam.vision.camera_path.reference_jitter`);
+    None without an orientation or an IMU over it."""
+    from dataclasses import asdict
+
+    from lbdu_gtsam.vision.camera_path import reference_jitter
+
+    gt = seq.gt
+    if len(gt) < 3 or np.isnan(gt.q_WB_wxyz).any() or len(seq.imu) < 2:
+        return None
+    j = reference_jitter(gt, seq.imu)
+    return None if j is None else asdict(j)
 
 
 def load_any(path: Path, args: argparse.Namespace | None = None) -> Sequence:
@@ -131,6 +146,15 @@ def _fmt(s: dict[str, Any]) -> str:
                      f"covers {g['coverage_pct']:.1f}% of IMU samples")
         lines.append(f"             {g['gaps']} gaps > {g['gap_threshold_s'] * 1e3:.0f} ms, "
                      f"largest {g['max_gap_s']:.3f} s (at {g['max_gap_at_s']:.2f} s)")
+        j = g["jitter"]
+        if j is not None:
+            share = (lambda x: "-" if x is None else f"{100 * x:.1f} %")
+            lines.append(f"             attitude vs gyro over {j['window_s']:g} s: median "
+                         f"{j['attitude_median_deg']:.3f} deg, p99 {j['attitude_p99_deg']:.3f} "
+                         f"deg; > 1 deg {share(j['over_1deg_near_gap'])} within 0.5 s of a "
+                         f"gap, {share(j['over_1deg_far_from_gap'])} beyond 2 s")
+            rms = ", ".join(f"{x:.2f}" for x in j["position_rms_mm"])
+            lines.append(f"             position jitter about a cubic fit: {rms} mm rms")
     cam = s["camera"]
     lines.append("  camera     none" if cam is None else
                  f"  camera     {cam['frames']} frames at {cam['rate_hz']:.2f} Hz, "

@@ -1,16 +1,17 @@
 """The path the semi-synthetic camera follows: the ground truth as recorded, or with
 the reference's own jitter taken out (``--camera-path smoothed``).
 
-Motion capture's attitude jitters and, near its dropouts, glitches. Against the integrated
-gyro over 0.1 s windows TUM-VI room2's mocap is off by 0.21 deg (median; p99 2.1 deg),
-EuRoC V1_03's Vicon by 0.04 deg (p99 0.37 deg); within 0.2 s of a room2 dropout 44 % of
-the windows are off by more than 1 deg, beyond 2 s 1 %. Its position jitters by about
-1 mm (EuRoC: 0.1 mm). A synthetic camera that follows the recorded path sees every
+Motion capture's attitude jitters and, near its dropouts, glitches. Its 0.1 s increments
+against the gyro's (:func:`reference_jitter`, printed by ``lbdu info``): TUM-VI room2
+0.19 deg median, p99 2.0 deg, and off by more than 1 deg in 26 % of the windows within
+0.5 s of a dropout (1.2 % beyond 2 s); room4 / room6 0.14 / 0.15 deg; EuRoC V1_03's Vicon
+0.013 deg, p99 0.034 deg. A synthetic camera that follows the recorded path sees every
 feature of a frame move with that jitter at once: a frame-common error that no camera on
 the real rig makes, that the estimators take for motion, and that the real IMU
 contradicts. ``smoothed`` keeps the reference's attitude above a time scale
 (``attitude_window_s``) and takes the gyro's increments below it, and fits the position
-locally; the dataset's ground truth stays the reference every metric is scored against.
+locally (TUM-VI's jitters by 0.2-0.4 mm rms, EuRoC MH_04's laser tracker by about 1 mm);
+the dataset's ground truth stays the reference every metric is scored against.
 
 Per contiguous stretch of the ground truth (split where it has gaps,
 :meth:`~lbdu_gtsam.types.GroundTruth.gaps`), with ``R_g(t)`` the gyro integrated over the
@@ -42,6 +43,21 @@ from lbdu_gtsam.types import GroundTruth, ImuSamples
 
 
 @dataclass(frozen=True)
+class ReferenceJitter:
+    """How far the ground truth's attitude increments over ``window_s`` disagree with the
+    gyro's (deg, the stretch's bias removed): median and 99th percentile; the share of
+    windows off by more than 1 deg within 0.5 s of a gap and more than 2 s from one; and
+    the position's RMS jitter about a local cubic fit (mm, per axis)."""
+
+    window_s: float
+    attitude_median_deg: float
+    attitude_p99_deg: float
+    over_1deg_near_gap: float | None
+    over_1deg_far_from_gap: float | None
+    position_rms_mm: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
 class SmoothingOptions:
     """Time scales of :func:`smoothed_ground_truth`, s (module doc)."""
 
@@ -59,7 +75,7 @@ def smoothed_ground_truth(gt: GroundTruth, imu: ImuSamples,
     p = gt.p_WB.copy()
     rate_hz = 1e9 / np.median(np.diff(gt.t_ns))
     window = _samples(opts.attitude_window_s, rate_hz)
-    for s in _stretches(gt):
+    for s in _stretches(gt, imu):
         t_ns = gt.t_ns[s]
         if len(t_ns) <= window:
             continue
@@ -70,16 +86,51 @@ def smoothed_ground_truth(gt: GroundTruth, imu: ImuSamples,
     return replace(gt, p_WB=p, q_WB_wxyz=so3.quat_from_matrix(R))
 
 
+def reference_jitter(gt: GroundTruth, imu: ImuSamples, window_s: float = 0.1,
+                     opts: SmoothingOptions = SmoothingOptions()) -> ReferenceJitter | None:
+    """:class:`ReferenceJitter` of ``gt`` against ``imu``'s gyro (``lbdu info``); None when
+    no stretch spans a window."""
+    rate_hz = 1e9 / np.median(np.diff(gt.t_ns))
+    n = max(1, int(round(window_s * rate_hz)))
+    gap_ns = np.array([t for g in gt.gaps() for t in g], dtype=np.int64)
+    err, dist, jit = [], [], []
+    for s in _stretches(gt, imu):
+        t_ns, R_gt = gt.t_ns[s], gt.R_WB[s]
+        if len(t_ns) <= n:
+            continue
+        R_g = _gyro_attitude(imu, t_ns, _gyro_bias(imu, t_ns, R_gt, opts.bias_window_s))
+        d = np.swapaxes(R_g[:-n], -1, -2) @ R_g[n:]
+        d_gt = np.swapaxes(R_gt[:-n], -1, -2) @ R_gt[n:]
+        err.append(np.degrees(np.linalg.norm(so3.log(np.swapaxes(d, -1, -2) @ d_gt), axis=1)))
+        mid = (t_ns[:-n] + t_ns[n:]) // 2
+        dist.append(np.abs(mid[:, None] - gap_ns[None]).min(1) * 1e-9 if len(gap_ns)
+                    else np.full(len(mid), np.inf))
+        w = _samples(opts.position_window_s, rate_hz)
+        if len(t_ns) > w:
+            jit.append(gt.p_WB[s] - savgol_filter(gt.p_WB[s], w, 3, axis=0, mode="interp"))
+    if not err:
+        return None
+    e, d = np.concatenate(err), np.concatenate(dist)
+    share = (lambda m: float(np.mean(e[m] > 1.0)) if m.any() else None)
+    rms = np.sqrt(np.mean(np.concatenate(jit) ** 2, axis=0)) * 1e3 if jit else np.full(3, np.nan)
+    return ReferenceJitter(window_s, float(np.median(e)), float(np.percentile(e, 99)),
+                           share(d < 0.5), share(d > 2.0), tuple(float(x) for x in rms))
+
+
 def _samples(window_s: float, rate_hz: float) -> int:
     """An odd window length in samples, at least 5."""
     return max(5, int(round(window_s * rate_hz)) | 1)
 
 
-def _stretches(gt: GroundTruth) -> list[slice]:
-    """Index ranges of ``gt`` between its gaps."""
+def _stretches(gt: GroundTruth, imu: ImuSamples) -> list[slice]:
+    """Index ranges of ``gt`` between its gaps, each cut to the IMU's span (empty ones
+    left out)."""
     cut = np.flatnonzero(np.diff(gt.t_ns) * 1e-9 > gt.max_interp_gap_s) + 1
     edges = np.r_[0, cut, len(gt)]
-    return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+    lo = np.searchsorted(gt.t_ns, imu.t_ns[0])
+    hi = np.searchsorted(gt.t_ns, imu.t_ns[-1], side="right")
+    spans = [(max(int(a), lo), min(int(b), hi)) for a, b in zip(edges[:-1], edges[1:])]
+    return [slice(a, b) for a, b in spans if b - a >= 2]
 
 
 def _gyro_attitude(imu: ImuSamples, t_ns: np.ndarray, b_g: np.ndarray) -> np.ndarray:
