@@ -6,7 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from lbdu_gtsam.cli.args import fraction, nonneg_float, nonneg_int, positive_int
+from lbdu_gtsam.cli.args import (add_camera_path, fraction, nonneg_float, nonneg_int,
+                                 positive_int)
 from lbdu_gtsam.errors import DataError
 
 
@@ -24,6 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     sim.add_argument("--pixel-sigma", type=nonneg_float, help="pixel noise std, px (default 1)")
     sim.add_argument("--outlier-fraction", type=fraction,
                      help="fraction of tracks that are persistently wrong (default 0.02)")
+    add_camera_path(sim)
     sim.set_defaults(func=_simulate)
 
     trk = fsub.add_parser("track", help="KLT front end on the sequence's images")
@@ -100,7 +102,7 @@ def _simulate(args: argparse.Namespace) -> int:
     if seq.gt is None:
         raise DataError(seq.path, "lbdu features simulate needs ground truth")
     given = {"max_features": args.max_features, "pixel_sigma_px": args.pixel_sigma,
-             "outlier_fraction": args.outlier_fraction}
+             "outlier_fraction": args.outlier_fraction, "camera_path": args.camera_path}
     cfg = SynthConfig(**{k: v for k, v in given.items() if v is not None})
     tracks = simulate_tracks(seq, seed=args.seed, config=cfg)
     return _finish(args, tracks, calib, seq.t0_ns, outage, ramp)
