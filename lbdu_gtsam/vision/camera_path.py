@@ -169,10 +169,8 @@ def _gyro_bias(imu: ImuSamples, t_ns: np.ndarray, R_gt: np.ndarray, window_s: fl
 
 def _smoothed_attitude(R_gt: np.ndarray, R_g: np.ndarray, window: int,
                        glitch_window: int) -> np.ndarray:
-    """``C_s R_g`` (module doc) over one stretch; ``R_gt`` itself if shorter than a window."""
+    """``C_s R_g`` (module doc) over one stretch longer than ``window`` samples."""
     n = len(R_gt)
-    if n <= window:
-        return R_gt
     C = R_gt @ np.swapaxes(R_g, -1, -2)
     C0 = C[n // 2]
     c = so3.log(C0.T[None] @ C)
