@@ -99,8 +99,8 @@ def _early_vision(monkeypatch, end_s: float):
     from lbdu_gtsam import runner
     make = runner.make_tracks
 
-    def early(seq, vision, seed, distortion=None):
-        tracks, notes = make(seq, vision, seed, distortion)
+    def early(seq, vision, seed, *args):
+        tracks, notes = make(seq, vision, seed, *args)
         return tracks.keep_frames(tracks.frame_t_ns <= seq.t0_ns + int(end_s * 1e9)), notes
     monkeypatch.setattr(runner, "make_tracks", early)
 
