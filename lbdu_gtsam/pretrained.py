@@ -3,9 +3,10 @@
 Each shipped model is an ordinary model directory (``lbdu train`` output) under
 ``lbdu_gtsam/pretrained/NAME/``, with ``reference.json``: the numbers it gave on one
 test sequence when it was shipped (:func:`record_reference`: the open-loop AOE and the
-means of its accel and noise stages), which ``tests/test_pretrained.py`` reproduces to 1e-6. Its ``config.json`` ``meta.provenance``
-records how it was trained (:func:`provenance`: command, commit, split, preset, seed,
-checksums of the training data and of the weights).
+means of its accel and noise stages), which ``tests/test_pretrained.py`` reproduces to
+1e-6. Its ``config.json`` ``meta.provenance`` records how it was trained
+(:func:`provenance`: command, commit, split, preset, seed, checksums of the training
+data and of the weights).
 
 Every command that takes ``--model`` accepts a shipped name or a directory
 (:func:`resolve_model`); a directory of that name in the working directory wins,

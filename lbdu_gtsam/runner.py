@@ -110,7 +110,8 @@ def make_tracks(seq: Sequence, vision: str, seed: int, distortion: str | None = 
 
     ``distortion`` (a ``--distortion`` spec) is applied to the images for ``klt``,
     which then tracks the shifted images; the caller applies it to the other tracks.
-    ``camera_path``: the path ``simulate``'s camera follows (:mod:`lbdu_gtsam.vision.camera_path`)."""
+    ``camera_path``: the path ``simulate``'s camera follows
+    (:mod:`lbdu_gtsam.vision.camera_path`)."""
     from lbdu_gtsam.io.asl import require_calib
 
     if vision == "none":

@@ -70,9 +70,8 @@ def _command(args: argparse.Namespace) -> list[str]:
     """The command line equivalent to ``args`` (what config.json records to rerun)."""
     cmd = ["lbdu", "experiment"] + ([args.name] if args.name else [])
     for flag in ("config", "data", "model", "integration", "camera_path", "out", "repeats",
-                 "estimators",
-                 "sequences",
-                 "duration", "outage_start", "executor", "ray_address", "workers"):
+                 "estimators", "sequences", "duration", "outage_start", "executor",
+                 "ray_address", "workers"):
         v = getattr(args, flag)
         for x in (v if isinstance(v, list) else [v]):
             if x is not None:

@@ -6,8 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from lbdu_gtsam.cli.args import (add_camera_path, add_integration, add_overwrite, model_dir, nonneg_int,
-                                 positive_float, positive_int)
+from lbdu_gtsam.cli.args import (add_camera_path, add_integration, add_overwrite, model_dir,
+                                 nonneg_int, positive_float, positive_int)
 
 # Each flag's place in the config file (lbdu_gtsam.config.RunFile); a flag given wins.
 FLAG_KEYS = {"data": "data", "estimator": "estimator", "model": "imu.model", "bias": "imu.bias",

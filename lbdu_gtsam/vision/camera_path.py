@@ -79,10 +79,9 @@ def smoothed_ground_truth(gt: GroundTruth, imu: ImuSamples,
         t_ns = gt.t_ns[s]
         if len(t_ns) <= window:
             continue
-        R_g = _gyro_attitude(imu, t_ns, _gyro_bias(imu, t_ns, gt.R_WB[s], opts.bias_window_s))
+        R_g = _bias_free_gyro_attitude(imu, t_ns, gt.R_WB[s], opts)
         R[s] = _smoothed_attitude(gt.R_WB[s], R_g, window, _samples(opts.glitch_window_s, rate_hz))
-        p[s] = savgol_filter(gt.p_WB[s], _samples(opts.position_window_s, rate_hz), 3, axis=0,
-                             mode="interp")
+        p[s] = _position_fit(gt.p_WB[s], _samples(opts.position_window_s, rate_hz))
     return replace(gt, p_WB=p, q_WB_wxyz=so3.quat_from_matrix(R))
 
 
@@ -98,7 +97,7 @@ def reference_jitter(gt: GroundTruth, imu: ImuSamples, window_s: float = 0.1,
         t_ns, R_gt = gt.t_ns[s], gt.R_WB[s]
         if len(t_ns) <= n:
             continue
-        R_g = _gyro_attitude(imu, t_ns, _gyro_bias(imu, t_ns, R_gt, opts.bias_window_s))
+        R_g = _bias_free_gyro_attitude(imu, t_ns, R_gt, opts)
         d = np.swapaxes(R_g[:-n], -1, -2) @ R_g[n:]
         d_gt = np.swapaxes(R_gt[:-n], -1, -2) @ R_gt[n:]
         err.append(np.degrees(np.linalg.norm(so3.log(np.swapaxes(d, -1, -2) @ d_gt), axis=1)))
@@ -107,7 +106,7 @@ def reference_jitter(gt: GroundTruth, imu: ImuSamples, window_s: float = 0.1,
                     else np.full(len(mid), np.inf))
         w = _samples(opts.position_window_s, rate_hz)
         if len(t_ns) > w:
-            jit.append(gt.p_WB[s] - savgol_filter(gt.p_WB[s], w, 3, axis=0, mode="interp"))
+            jit.append(gt.p_WB[s] - _position_fit(gt.p_WB[s], w))
     if not err:
         return None
     e, d = np.concatenate(err), np.concatenate(dist)
@@ -131,6 +130,17 @@ def _stretches(gt: GroundTruth, imu: ImuSamples) -> list[slice]:
     hi = np.searchsorted(gt.t_ns, imu.t_ns[-1], side="right")
     spans = [(max(int(a), lo), min(int(b), hi)) for a, b in zip(edges[:-1], edges[1:])]
     return [slice(a, b) for a, b in spans if b - a >= 2]
+
+
+def _position_fit(p: np.ndarray, window: int) -> np.ndarray:
+    """Positions (N,3) fitted by a cubic Savitzky-Golay filter over ``window`` samples."""
+    return savgol_filter(p, window, 3, axis=0, mode="interp")
+
+
+def _bias_free_gyro_attitude(imu: ImuSamples, t_ns: np.ndarray, R_gt: np.ndarray,
+                             opts: SmoothingOptions) -> np.ndarray:
+    """:func:`_gyro_attitude` over one stretch, less the gyro's bias against ``R_gt``."""
+    return _gyro_attitude(imu, t_ns, _gyro_bias(imu, t_ns, R_gt, opts.bias_window_s))
 
 
 def _gyro_attitude(imu: ImuSamples, t_ns: np.ndarray, b_g: np.ndarray) -> np.ndarray:
